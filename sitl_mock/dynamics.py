@@ -1,0 +1,429 @@
+"""The vehicle's physics and its autopilot's position/attitude controller.
+
+This is the plant of Pan et al., Section 2.1 (Eq. 1-5), in the MAVLink local frame:
+NED, z down, gravity +z.  Two plants share one controller and one setpoint interface:
+
+* ``PointMass`` -- the translational model the paper's design assumes (Eq. 16):
+  p' = v + D_p dd,  v' = a_cmd + D_v dd.
+* ``RigidBody`` -- Eq. 1-5 with the attitude loop: the position controller's
+  acceleration demand becomes a thrust vector (Eq. 2-3), the attitude loop
+  (Eq. 5, second half) turns the body towards it, and the achieved acceleration
+  lags the demand by the attitude dynamics.
+
+The position controller is Eq. 5 written with positive gains, the form PX4 and
+ArduPilot use:  a_cmd = -kp (p - p_sp) - kv (v - v_sp) + a_sp.  The paper writes the
+same law as Kp e_p + Kv e_v + p''_d with Kp = -diag(kp), e_p = p - p_d.
+
+The attitude law of Eq. 5 as printed (theta = K_xi e_xi + K_w xi', K_xi > 0,
+e_xi = xi - xi_d) is unstable; the stabilising law is tau = -K_xi e_xi - K_w xi'.
+
+Everything here is plain Python floats: the plant is stepped at >= 500 Hz in
+lockstep simulations and in the mock vehicle, and a 3-vector in numpy costs more
+in call overhead than the arithmetic it holds.
+
+This module never imports mavguard: it is the other side of the wire.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+GRAVITY = 9.80665
+
+Vec3 = tuple[float, float, float]
+
+
+def _vec3(value, name: str) -> Optional[Vec3]:
+    if value is None:
+        return None
+    try:
+        x, y, z = (float(c) for c in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be three numbers, got {value!r}") from None
+    if not all(math.isfinite(c) for c in (x, y, z)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return (x, y, z)
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What the position controller tracks: each field present or absent.
+
+    ``None`` means the field is absent (its bit set in a MAVLink type_mask).
+    Semantics follow PX4's offboard position controller:
+      * position present: the position loop runs; an absent velocity is a zero
+        velocity feed-forward, an absent acceleration a zero feed-forward;
+      * position absent, velocity present: velocity control;
+      * only acceleration present: acceleration control (a_cmd = a_sp);
+      * nothing present: hold (zero velocity, zero acceleration).
+    """
+
+    position: Optional[Vec3] = None
+    velocity: Optional[Vec3] = None
+    acceleration: Optional[Vec3] = None
+    yaw: Optional[float] = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", _vec3(self.position, "position"))
+        object.__setattr__(self, "velocity", _vec3(self.velocity, "velocity"))
+        object.__setattr__(self, "acceleration", _vec3(self.acceleration, "acceleration"))
+        if self.yaw is not None:
+            yaw = float(self.yaw)
+            if not math.isfinite(yaw):
+                raise ValueError(f"yaw must be finite, got {self.yaw!r}")
+            object.__setattr__(self, "yaw", yaw)
+
+
+HOLD = Setpoint()
+
+
+@dataclass
+class Params:
+    """Table 4 of the paper, NED frame, gains as positive numbers."""
+
+    mass: float = 1.121
+    inertia: Vec3 = (0.01, 0.0082, 0.0148)
+    kp: Vec3 = (6.0, 6.0, 6.0)  # paper: Kp = -diag(6, 6, 6)
+    kv: Vec3 = (8.0, 8.0, 15.0)  # paper: Kv = -diag(8, 8, 15)
+    k_att: Vec3 = (2.25, 1.85, 0.59)  # K_xi  [N m / rad]
+    k_rate: Vec3 = (0.2, 0.16, 0.12)  # K_omega [N m s / rad]
+    # AUD input matrix D (6x3) as its two diagonal blocks: D = [diag(d_p); diag(d_v)].
+    # The paper's D = [0.2, 0.2, 0.1, 0.1, 0.2, 0.1]^T is read as
+    # [diag(0.2, 0.2, 0.1); diag(0.1, 0.2, 0.1)] in its z-up (ENU) frame; rotated to
+    # NED (x and y swap, z flips sign on both sides of D) it is:
+    d_p: Vec3 = (0.2, 0.2, 0.1)
+    d_v: Vec3 = (0.2, 0.1, 0.1)
+    # Limits a real autopilot applies.  The paper has none; without a tilt limit a
+    # large attack drives the rigid body through 90 degrees of tilt, where Euler angles
+    # are singular, so the rigid body keeps PX4's default (MPC_TILTMAX_AIR = 45 deg).
+    # The point mass ignores it.  None: unlimited.
+    max_tilt: Optional[float] = math.radians(45.0)  # [rad]
+    max_accel: Optional[float] = None  # horizontal acceleration demand [m/s^2]
+
+    def __post_init__(self):
+        for name in ("inertia", "kp", "kv", "k_att", "k_rate", "d_p", "d_v"):
+            setattr(self, name, _vec3(getattr(self, name), name))
+        if not self.mass > 0:
+            raise ValueError(f"mass must be positive, got {self.mass!r}")
+        for name in ("inertia", "kp", "kv", "k_att", "k_rate"):
+            if min(getattr(self, name)) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+
+
+@dataclass
+class State:
+    """The true state of the vehicle (NED, SI units, Euler angles ZYX)."""
+
+    position: Vec3
+    velocity: Vec3
+    attitude: Vec3  # roll, pitch, yaw [rad]
+    rates: Vec3  # body rates p, q, r [rad/s]
+    acceleration: Vec3  # achieved kinematic acceleration [m/s^2]
+    attitude_target: Vec3  # xi_d of Eq. 3 [rad]
+    thrust: float  # f of Eq. 2 [N]
+    accel_command: Vec3  # a_cmd of Eq. 5 [m/s^2]
+
+
+def position_control(sp: Setpoint, p: Sequence[float], v: Sequence[float], params: Params) -> Vec3:
+    """Eq. 5, translational part: the acceleration demand for setpoint ``sp``."""
+    kp, kv = params.kp, params.kv
+    acc = sp.acceleration or (0.0, 0.0, 0.0)
+    if sp.position is not None:
+        ps = sp.position
+        vs = sp.velocity or (0.0, 0.0, 0.0)
+        a = [
+            -kp[i] * (p[i] - ps[i]) - kv[i] * (v[i] - vs[i]) + acc[i]
+            for i in range(3)
+        ]
+    elif sp.velocity is not None:
+        vs = sp.velocity
+        a = [-kv[i] * (v[i] - vs[i]) + acc[i] for i in range(3)]
+    elif sp.acceleration is not None:
+        a = list(acc)
+    else:
+        a = [-kv[i] * v[i] for i in range(3)]
+    lim = params.max_accel
+    if lim is not None:
+        h = math.hypot(a[0], a[1])
+        if h > lim:
+            a[0] *= lim / h
+            a[1] *= lim / h
+    return (a[0], a[1], a[2])
+
+
+def attitude_target(a_cmd: Sequence[float], yaw: float, params: Params) -> tuple[float, float, float]:
+    """Eq. 3 in NED: desired roll and pitch for acceleration ``a_cmd`` and the thrust.
+
+    The thrust vector the body must point along is F~ = m (g e3 - a_cmd) (NED: up is
+    -z, so this is -F_des of the paper's z-up Eq. 2).  With psi the yaw,
+    theta_d = atan((F~x cos psi + F~y sin psi) / F~z),
+    phi_d   = atan(cos theta_d (F~x sin psi - F~y cos psi) / F~z).
+    Returns (phi_d, theta_d, |F~|).
+    """
+    m = params.mass
+    fx = -m * a_cmd[0]
+    fy = -m * a_cmd[1]
+    fz = m * (GRAVITY - a_cmd[2])
+    if fz < 0.05 * m * GRAVITY:  # never ask for inverted flight
+        fz = 0.05 * m * GRAVITY
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    theta = math.atan((fx * cy + fy * sy) / fz)
+    phi = math.atan(math.cos(theta) * (fx * sy - fy * cy) / fz)
+    tilt = params.max_tilt
+    if tilt is not None:
+        # Scale the horizontal demand down until the tilt fits, keeping its direction.
+        c = math.cos(phi) * math.cos(theta)
+        if c < math.cos(tilt):
+            h = math.hypot(fx, fy)
+            k = fz * math.tan(tilt) / h
+            fx, fy = fx * k, fy * k
+            theta = math.atan((fx * cy + fy * sy) / fz)
+            phi = math.atan(math.cos(theta) * (fx * sy - fy * cy) / fz)
+    return phi, theta, math.sqrt(fx * fx + fy * fy + fz * fz)
+
+
+class Plant:
+    """Common interface: a setpoint in, ``step(dt)`` to advance, ``state`` out."""
+
+    def __init__(self, params: Optional[Params] = None, position: Sequence[float] = (0.0, 0.0, 0.0),
+                 velocity: Sequence[float] = (0.0, 0.0, 0.0), yaw: float = 0.0):
+        self.params = params or Params()
+        self.t = 0.0
+        self.setpoint: Setpoint = HOLD
+        self.disturbance: Vec3 = (0.0, 0.0, 0.0)  # dd of Eq. 16, enters through D
+        self._p = list(_vec3(position, "position"))
+        self._v = list(_vec3(velocity, "velocity"))
+        self._yaw0 = float(yaw)
+        self._a_cmd: Vec3 = (0.0, 0.0, 0.0)
+
+    def set_setpoint(self, sp: Setpoint) -> None:
+        self.setpoint = sp
+
+    def set_disturbance(self, dd: Sequence[float]) -> None:
+        self.disturbance = _vec3(dd, "disturbance")
+
+    def reset(self, position: Sequence[float], velocity: Sequence[float] = (0.0, 0.0, 0.0),
+              yaw: Optional[float] = None) -> None:
+        """Put the body at ``position`` with ``velocity``, level, with no body rates.
+
+        For ground contact in the mock vehicle (touchdown, lift-off) and for placing a
+        simulation; the setpoint, the disturbance and the clock ``t`` are left alone.
+        ``yaw`` defaults to the initial yaw.
+        """
+        self._p[:] = _vec3(position, "position")
+        self._v[:] = _vec3(velocity, "velocity")
+        self._a_cmd = (0.0, 0.0, 0.0)
+        self._reset_attitude(self._yaw0 if yaw is None else float(yaw))
+
+    def _reset_attitude(self, yaw: float) -> None:
+        pass
+
+    def advance(self, duration: float, dt: float) -> None:
+        """Advance by ``duration`` seconds in steps of at most ``dt``."""
+        n = max(1, int(math.ceil(duration / dt - 1e-9)))
+        h = duration / n
+        for _ in range(n):
+            self.step(h)
+
+    def step(self, dt: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    @property
+    def state(self) -> State:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class PointMass(Plant):
+    """x' = A x + B a_cmd + D dd (Eq. 16 with the autopilot's Eq. 5 closing the loop)."""
+
+    kind = "point-mass"
+
+    def step(self, dt: float) -> None:
+        prm = self.params
+        sp = self.setpoint
+        dd = self.disturbance
+        dp = [prm.d_p[i] * dd[i] for i in range(3)]
+        dv = [prm.d_v[i] * dd[i] for i in range(3)]
+        p, v = self._p, self._v
+        # The controller is sampled once per plant step (zero-order hold), as an
+        # autopilot's position loop is.  Within the step the model is linear:
+        # p'' = a + dv, p' = v + dp, integrated exactly.
+        a = position_control(sp, p, v, prm)
+        self._a_cmd = a
+        for i in range(3):
+            acc = a[i] + dv[i]
+            p[i] += (v[i] + dp[i]) * dt + 0.5 * acc * dt * dt
+            v[i] += acc * dt
+        self.t += dt
+
+    @property
+    def state(self) -> State:
+        a = self._a_cmd
+        dv = [self.params.d_v[i] * self.disturbance[i] for i in range(3)]
+        acc = (a[0] + dv[0], a[1] + dv[1], a[2] + dv[2])
+        phi, theta, thrust = attitude_target(a, self._yaw0, self.params)
+        return State(tuple(self._p), tuple(self._v), (phi, theta, self._yaw0), (0.0, 0.0, 0.0),
+                     acc, (phi, theta, self._yaw0), thrust, a)
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class RigidBody(Plant):
+    """Eq. 1-5: translational dynamics driven by thrust along the body axis.
+
+    State: p, v (NED), Euler angles xi = (phi, theta, psi) (ZYX), body rates w.
+      m v' = -f R(xi) e3 + m g e3 + m D_v dd      (Eq. 1-2, NED)
+      p'   = v + D_p dd
+      I w' = tau - w x (I w)                      (Euler's equation; the paper's M xi'' + N xi' = tau)
+      xi'  = T(xi) w                              (Euler-angle kinematics)
+      tau  = -K_xi (xi - xi_d) - K_w xi'          (Eq. 5, sign corrected)
+      f    = F~ . (R e3)                          (thrust along the current body axis)
+    The controller (position and attitude) is sampled once per step; the body is
+    integrated with RK4 within it.
+    """
+
+    kind = "rigid-body"
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._xi = [0.0, 0.0, self._yaw0]
+        self._w = [0.0, 0.0, 0.0]
+        self._xi_d: Vec3 = (0.0, 0.0, self._yaw0)
+        self._f = self.params.mass * GRAVITY
+        self._acc: Vec3 = (0.0, 0.0, 0.0)
+
+    def _reset_attitude(self, yaw: float) -> None:
+        self._xi[:] = [0.0, 0.0, _wrap(yaw)]
+        self._w[:] = [0.0, 0.0, 0.0]
+        self._xi_d = (0.0, 0.0, _wrap(yaw))
+        self._f = self.params.mass * GRAVITY
+        self._acc = (0.0, 0.0, 0.0)
+
+    def _deriv(self, s, tau, f, dp, dv):
+        prm = self.params
+        m = prm.mass
+        ix, iy, iz = prm.inertia
+        px, py, pz, vx, vy, vz, ph, th, ps, wp, wq, wr = s
+        cph, sph = math.cos(ph), math.sin(ph)
+        cth, sth = math.cos(th), math.sin(th)
+        cps, sps = math.cos(ps), math.sin(ps)
+        # R e3 (third column of R_z(psi) R_y(theta) R_x(phi)); Eq. 2 with its second
+        # row corrected to sin(psi) sin(theta) cos(phi) - cos(psi) sin(phi).
+        b3x = cps * sth * cph + sps * sph
+        b3y = sps * sth * cph - cps * sph
+        b3z = cth * cph
+        fm = f / m
+        ax = -fm * b3x + dv[0]
+        ay = -fm * b3y + dv[1]
+        az = -fm * b3z + GRAVITY + dv[2]
+        # Euler-angle kinematics (ZYX).
+        tth = sth / cth
+        dph = wp + (wq * sph + wr * cph) * tth
+        dth = wq * cph - wr * sph
+        dps = (wq * sph + wr * cph) / cth
+        # Euler's equation in the body frame.
+        dwp = (tau[0] - (iz - iy) * wq * wr) / ix
+        dwq = (tau[1] - (ix - iz) * wr * wp) / iy
+        dwr = (tau[2] - (iy - ix) * wp * wq) / iz
+        return (vx + dp[0], vy + dp[1], vz + dp[2], ax, ay, az, dph, dth, dps, dwp, dwq, dwr)
+
+    def step(self, dt: float) -> None:
+        prm = self.params
+        sp = self.setpoint
+        dd = self.disturbance
+        dp = (prm.d_p[0] * dd[0], prm.d_p[1] * dd[1], prm.d_p[2] * dd[2])
+        dv = (prm.d_v[0] * dd[0], prm.d_v[1] * dd[1], prm.d_v[2] * dd[2])
+        p, v, xi, w = self._p, self._v, self._xi, self._w
+        # Position loop (Eq. 5) and desired attitude (Eq. 3).
+        a_cmd = position_control(sp, p, v, prm)
+        yaw_d = sp.yaw if sp.yaw is not None else self._yaw0
+        phi_d, theta_d, _ = attitude_target(a_cmd, yaw_d, prm)
+        self._a_cmd = a_cmd
+        self._xi_d = (phi_d, theta_d, yaw_d)
+        # Thrust along the current body axis: f = F~ . R e3.
+        m = prm.mass
+        ph, th, ps = xi
+        b3 = (math.cos(ps) * math.sin(th) * math.cos(ph) + math.sin(ps) * math.sin(ph),
+              math.sin(ps) * math.sin(th) * math.cos(ph) - math.cos(ps) * math.sin(ph),
+              math.cos(th) * math.cos(ph))
+        f = m * (-a_cmd[0] * b3[0] - a_cmd[1] * b3[1] + (GRAVITY - a_cmd[2]) * b3[2])
+        f = max(0.0, f)
+        self._f = f
+        # Attitude loop (Eq. 5, sign corrected) on Euler angles and Euler rates.
+        sph, cph = math.sin(ph), math.cos(ph)
+        cth = math.cos(th)
+        rates = (w[0] + (w[1] * sph + w[2] * cph) * math.tan(th),
+                 w[1] * cph - w[2] * sph,
+                 (w[1] * sph + w[2] * cph) / cth)
+        err = (ph - phi_d, th - theta_d, _wrap(ps - yaw_d))
+        ka, kr = prm.k_att, prm.k_rate
+        tau = tuple(-ka[i] * err[i] - kr[i] * rates[i] for i in range(3))
+        # RK4 over the step with the controller held.
+        s0 = (*p, *v, *xi, *w)
+        k1 = self._deriv(s0, tau, f, dp, dv)
+        s1 = tuple(s0[i] + 0.5 * dt * k1[i] for i in range(12))
+        k2 = self._deriv(s1, tau, f, dp, dv)
+        s2 = tuple(s0[i] + 0.5 * dt * k2[i] for i in range(12))
+        k3 = self._deriv(s2, tau, f, dp, dv)
+        s3 = tuple(s0[i] + dt * k3[i] for i in range(12))
+        k4 = self._deriv(s3, tau, f, dp, dv)
+        s = [s0[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(12)]
+        self._p[:] = s[0:3]
+        self._v[:] = s[3:6]
+        self._xi[:] = s[6:9]
+        self._xi[2] = _wrap(self._xi[2])
+        self._w[:] = s[9:12]
+        k = self._deriv(tuple(s), tau, f, dp, dv)
+        self._acc = (k[3], k[4], k[5])
+        self.t += dt
+
+    @property
+    def state(self) -> State:
+        return State(tuple(self._p), tuple(self._v), tuple(self._xi), tuple(self._w), self._acc,
+                     self._xi_d, self._f, self._a_cmd)
+
+
+PLANTS = {"point-mass": PointMass, "rigid-body": RigidBody}
+
+
+def make_plant(kind: str, params: Optional[Params] = None, **kwargs) -> Plant:
+    try:
+        cls = PLANTS[kind]
+    except KeyError:
+        raise ValueError(f"unknown plant {kind!r}; choose one of {', '.join(PLANTS)}") from None
+    return cls(params, **kwargs)
+
+
+@dataclass
+class Noise:
+    """White Gaussian noise on the reported states (the controller uses the truth)."""
+
+    sigma_p: float = 0.0
+    sigma_v: float = 0.0
+    sigma_att: float = 0.0
+    sigma_rate: float = 0.0
+    seed: int = 0
+    _rng: random.Random = field(init=False, repr=False)
+
+    def __post_init__(self):
+        for name in ("sigma_p", "sigma_v", "sigma_att", "sigma_rate"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0")
+        self._rng = random.Random(self.seed)
+
+    def apply(self, state: State) -> State:
+        g = self._rng.gauss
+        sp, sv, sa, sr = self.sigma_p, self.sigma_v, self.sigma_att, self.sigma_rate
+        if sp == sv == sa == sr == 0.0:
+            return state
+        p = tuple(c + g(0.0, sp) for c in state.position) if sp else state.position
+        v = tuple(c + g(0.0, sv) for c in state.velocity) if sv else state.velocity
+        att = tuple(c + g(0.0, sa) for c in state.attitude) if sa else state.attitude
+        rates = tuple(c + g(0.0, sr) for c in state.rates) if sr else state.rates
+        return State(p, v, att, rates, state.acceleration, state.attitude_target,
+                     state.thrust, state.accel_command)
