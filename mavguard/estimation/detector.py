@@ -1,0 +1,128 @@
+"""Detection logic (Pan et al., Section 3.3, Eq. 27-28), made robust.
+
+Eq. 28 as printed:
+    flag 0  |e_p| <= eps                                  safe
+    flag 1  |e_p| >  eps, |x_tilde| <= eps                under attack
+    flag 2  |e_p| >  eps, |x_tilde| >  eps, r <= 0        under AUD
+    flag 3  |e_p| >  eps, |x_tilde| >  eps, r >  0        under AUD and attack
+
+Two defects, both fixed here (docs/theory.md, section 6):
+
+1. It reads "tracking error without UIO error" as an attack, so a small AUD inside
+   its bounds that acts along the input channel (x_tilde stays small) is flagged
+   as an attack, and so is the first moments of any AUD (x_tilde rises slower than
+   e_p).  The interval observer's residual r is the evidence that separates an
+   attack from a bounded AUD, so the attack decision is made on r alone.
+2. With compensation cancelling the attack, e_p returns below eps while the attack
+   goes on, and Eq. 28 says "safe".  r keeps the evidence: the interval observer
+   predicts the vehicle's motion from the setpoint the guard forwarded, and the
+   attacker's offset keeps the vehicle from obeying it.  (The RAO's F_hat is not
+   used as evidence: it also absorbs the AUD's component along B.)
+
+Verdict per sample:
+    attack   = r > 0, persistent
+    aud      = |x_tilde_p| > eps_x persistent, or |e_p| > eps persistent without attack
+    flag     = 3 if attack and aud, 1 if attack, 2 if aud, 0 otherwise
+    compensated = attack and the guard is compensating and |e_p| <= eps
+
+Persistence (hysteresis): a condition must hold for ``t_on`` seconds of vehicle
+time to become true and be absent for ``t_off`` seconds to become false, so one
+noisy sample cannot flip the verdict.  |e_p| and |x_tilde| are low-pass filtered
+(time constant ``tau``) before the thresholds, which scales their noise down by
+about sqrt(dt / (2 tau)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+SAFE, ATTACK, AUD, AUD_AND_ATTACK = 0, 1, 2, 3
+FLAG_NAMES = {SAFE: "safe", ATTACK: "under attack", AUD: "under AUD",
+              AUD_AND_ATTACK: "under AUD and attack"}
+
+
+class Persistent:
+    """A boolean that turns on after ``t_on`` s of evidence and off after ``t_off`` s without."""
+
+    def __init__(self, t_on: float, t_off: float):
+        self.t_on, self.t_off = float(t_on), float(t_off)
+        self.state = False
+        self._since = 0.0
+
+    def reset(self) -> None:
+        self.state = False
+        self._since = 0.0
+
+    def update(self, dt: float, evidence: bool) -> bool:
+        if evidence == self.state:
+            self._since = 0.0
+        else:
+            self._since += dt
+            if self._since >= (self.t_on if evidence else self.t_off) - 1e-9:
+                self.state = evidence
+                self._since = 0.0
+        return self.state
+
+
+@dataclass
+class DetectorConfig:
+    eps: float = 0.05  # |e_p| threshold [m] (the paper's epsilon)
+    eps_x: float = 0.05  # |x_tilde_p| threshold [m]
+    r_threshold: float = 0.0  # r > this is attack evidence
+    tau: float = 0.05  # low-pass time constant on |e_p| and |x_tilde| [s]
+    t_on: float = 0.06  # persistence to raise a condition [s]
+    t_off: float = 0.5  # persistence to clear it [s]
+    warmup: float = 1.0  # no verdict during the first seconds after a (re)start [s]
+
+
+class Detector:
+    """``update(dt, e_p, x_tilde, r, compensating)`` -> flag; keeps the evidence."""
+
+    def __init__(self, config: DetectorConfig | None = None):
+        self.cfg = config or DetectorConfig()
+        c = self.cfg
+        self._attack = Persistent(c.t_on, c.t_off)
+        self._uio = Persistent(c.t_on, c.t_off)
+        self._track = Persistent(c.t_on, c.t_off)
+        self.reset()
+
+    def reset(self) -> None:
+        self._attack.reset()
+        self._uio.reset()
+        self._track.reset()
+        self.ep_f = 0.0
+        self.xt_f = 0.0
+        self.flag = SAFE
+        self.compensated = False
+        self.attack = False
+        self.aud = False
+        self.elapsed = 0.0
+        self.evidence = False
+
+    @property
+    def armed(self) -> bool:
+        """Past the warm-up: verdicts (and compensation) may start."""
+        return self.elapsed >= self.cfg.warmup
+
+    def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool) -> int:
+        c = self.cfg
+        self.elapsed += dt
+        k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
+        self.ep_f += k * (float(np.linalg.norm(e_p)) - self.ep_f)
+        self.xt_f += k * (float(np.linalg.norm(x_tilde[:3])) - self.xt_f)
+        if self.elapsed < c.warmup:
+            return self.flag
+        self.evidence = r > c.r_threshold
+        self.attack = self._attack.update(dt, r > c.r_threshold)
+        uio = self._uio.update(dt, self.xt_f > c.eps_x)
+        track = self._track.update(dt, self.ep_f > c.eps)
+        self.aud = uio or (track and not self.attack)
+        if self.attack:
+            self.flag = AUD_AND_ATTACK if uio else ATTACK
+        else:
+            self.flag = AUD if self.aud else SAFE
+        self.compensated = bool(self.attack and compensating and self.ep_f <= c.eps)
+        return self.flag

@@ -1,0 +1,259 @@
+"""The translational model of Pan et al. (Eq. 16) and the vehicle's position controller (Eq. 5).
+
+Frame: MAVLink local NED (z down, gravity +z), SI units, accelerations throughout
+(the paper's F_a is written as a force in Eq. 7 but enters the model as F_a/m; here
+it is an acceleration from the start).  The paper writes z up; ``frames`` converts.
+
+    x = [p; v] in R^6,    x' = A x + B (u_0 + u_c + F_a) + D dd,    y = C x
+    A = [[0, I3], [0, 0]] (6x6),  B = [[0], [I3]] (6x3),  C = I6,  D (6x3).
+
+C = I6: LOCAL_POSITION_NED carries both position and velocity, and every observer
+needs velocity (docs/theory.md, section 2).
+
+The position controller is Eq. 5 with positive gains kp, kv (the paper's
+Kp = -diag(kp), Kv = -diag(kv), e_p = p - p_d):
+
+    u = -kp (p - p_sp) - kv (v - v_sp) + a_sp,
+
+with PX4's meaning of absent fields (see ``Reference``).  ``ResponseLag`` models the
+vehicle's achieved acceleration as a lagged copy of the commanded one: a point
+mass has none; a multirotor's attitude loop puts a second-order lag on x and y.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .linalg import ShapeError, as_matrix, as_vector
+
+I3 = np.eye(3)
+Z3 = np.zeros((3, 3))
+A = np.block([[Z3, I3], [Z3, Z3]])
+B = np.vstack([Z3, I3])
+C = np.eye(6)
+
+
+def _opt_vec(value, name: str) -> Optional[np.ndarray]:
+    if value is None:
+        return None
+    return as_vector(value, 3, name)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A setpoint as the vehicle interprets it: each field present (array) or absent (None).
+
+    PX4 offboard semantics, which ArduPilot GUIDED shares for the combinations it
+    accepts: with a position, an absent velocity or acceleration is a zero
+    feed-forward; without a position the velocity loop runs alone; with only an
+    acceleration the vehicle follows it open loop; with nothing it brakes.
+    """
+
+    position: Optional[np.ndarray] = None
+    velocity: Optional[np.ndarray] = None
+    acceleration: Optional[np.ndarray] = None
+    yaw: Optional[float] = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "position", _opt_vec(self.position, "position"))
+        object.__setattr__(self, "velocity", _opt_vec(self.velocity, "velocity"))
+        object.__setattr__(self, "acceleration", _opt_vec(self.acceleration, "acceleration"))
+
+    def p(self) -> np.ndarray:
+        return self.position if self.position is not None else np.zeros(3)
+
+    def v(self) -> np.ndarray:
+        return self.velocity if self.velocity is not None else np.zeros(3)
+
+    def a(self) -> np.ndarray:
+        return self.acceleration if self.acceleration is not None else np.zeros(3)
+
+    @property
+    def has_position(self) -> bool:
+        return self.position is not None
+
+    def shifted(self, dp=None, dv=None, da=None) -> "Reference":
+        """The same setpoint with offsets added; an offset on an absent field makes it present."""
+        pos = self.position if dp is None else self.p() + dp
+        vel = self.velocity if dv is None else self.v() + dv
+        acc = self.acceleration if da is None else self.a() + da
+        return Reference(pos, vel, acc, self.yaw)
+
+
+@dataclass(frozen=True)
+class ResponseLag:
+    """Achieved acceleration as a second-order lag of the commanded one, per axis.
+
+        a'' = wn^2 (u - a) - 2 zeta wn a'
+
+    ``wn`` of 0 (or None) on an axis means no lag there (a = u).  Identified from a
+    step response of the vehicle's closed loop (``mavguard design --identify``),
+    never guessed: underestimating the lag is the dangerous side.
+    """
+
+    wn: tuple = (0.0, 0.0, 0.0)
+    zeta: tuple = (0.7, 0.7, 0.7)
+
+    def __post_init__(self):
+        wn = as_vector([0.0 if w is None else w for w in np.atleast_1d(self.wn)], 3, "lag wn")
+        zeta = as_vector(self.zeta, 3, "lag zeta")
+        if np.any(wn < 0) or np.any(zeta <= 0):
+            raise ShapeError("lag wn must be >= 0 and zeta > 0")
+        object.__setattr__(self, "wn", tuple(float(w) for w in wn))
+        object.__setattr__(self, "zeta", tuple(float(z) for z in zeta))
+
+    @property
+    def active(self) -> bool:
+        return any(w > 0 for w in self.wn)
+
+
+@dataclass
+class VehicleModel:
+    """Everything the guard assumes about the vehicle (from configuration)."""
+
+    kp: np.ndarray = field(default_factory=lambda: np.array([6.0, 6.0, 6.0]))
+    kv: np.ndarray = field(default_factory=lambda: np.array([8.0, 8.0, 15.0]))
+    # The paper's D = [0.2, 0.2, 0.1, 0.1, 0.2, 0.1]^T read as [diag(0.2, 0.2, 0.1);
+    # diag(0.1, 0.2, 0.1)] in its z-up frame, rotated to NED (x and y swap).
+    D: np.ndarray = field(default_factory=lambda: np.vstack([np.diag([0.2, 0.2, 0.1]),
+                                                             np.diag([0.2, 0.1, 0.1])]))
+    dd_lower: np.ndarray = field(default_factory=lambda: np.full(3, -0.8))
+    dd_upper: np.ndarray = field(default_factory=lambda: np.full(3, 0.8))
+    lag: ResponseLag = field(default_factory=ResponseLag)
+
+    def __post_init__(self):
+        self.kp = as_vector(self.kp, 3, "kp")
+        self.kv = as_vector(self.kv, 3, "kv")
+        if np.any(self.kp <= 0) or np.any(self.kv <= 0):
+            raise ShapeError("kp and kv must be positive (the paper's Kp = -diag(kp), Kv = -diag(kv))")
+        self.D = as_matrix(self.D, (6, None), "D")
+        q = self.D.shape[1]
+        self.dd_lower = as_vector(self.dd_lower, q, "dd_lower")
+        self.dd_upper = as_vector(self.dd_upper, q, "dd_upper")
+        if np.any(self.dd_lower > self.dd_upper):
+            raise ShapeError("dd_lower must not exceed dd_upper")
+        if not isinstance(self.lag, ResponseLag):
+            self.lag = ResponseLag(**dict(self.lag))
+
+    @property
+    def K(self) -> np.ndarray:
+        """State feedback of Eq. 5 (3x6): u = K (x - x_sp) + a_sp."""
+        return np.hstack([-np.diag(self.kp), -np.diag(self.kv)])
+
+    @property
+    def A_bar(self) -> np.ndarray:
+        """Closed-loop error matrix of Eq. 37: [[0, I], [Kp, Kv]] with Kp = -diag(kp)."""
+        return A + B @ self.K
+
+    def control(self, x: np.ndarray, ref: Reference) -> np.ndarray:
+        """Eq. 5: the acceleration the vehicle commands for state ``x`` tracking ``ref``."""
+        p, v = x[:3], x[3:]
+        if ref.position is not None:
+            return -self.kp * (p - ref.position) - self.kv * (v - ref.v()) + ref.a()
+        if ref.velocity is not None:
+            return -self.kv * (v - ref.velocity) + ref.a()
+        if ref.acceleration is not None:
+            return ref.acceleration.copy()
+        return -self.kv * v
+
+    def attack_effect(self, ref: Reference, dp, dv=None, da=None) -> np.ndarray:
+        """F_a (an acceleration) produced by tampering ``ref`` by (dp, dv, da).
+
+        Eq. 7 with consistent signs: tampering p_d by delta changes Eq. 5's demand by
+        -Kp delta - Kv delta' + delta'' = kp delta + kv delta' + delta''
+        (the paper prints +Kp delta + Kv delta' + delta'', which has the wrong sign
+        for its own Kp < 0).  Only fields the setpoint carries are tampered.
+        """
+        out = np.zeros(3)
+        if ref.position is not None:
+            out += self.kp * np.asarray(dp, float)
+        if dv is not None and ref.velocity is not None:
+            out += self.kv * np.asarray(dv, float)
+        if da is not None and ref.acceleration is not None:
+            out += np.asarray(da, float)
+        return out
+
+
+class LagFilter:
+    """The vehicle's response lag applied to a known acceleration command (``ResponseLag``).
+
+    Per lagged axis: [a; a']' = [[0, 1], [-wn^2, -2 zeta wn]] [a; a'] + [0; wn^2] u,
+    sampled exactly with first-order hold on u.  Axes without lag pass u through.
+    ``step(dt, u)`` returns the achieved acceleration the model predicts at the end
+    of the step; ``rebase(u)`` replaces the held input after a setpoint change.
+    """
+
+    def __init__(self, lag: ResponseLag):
+        from .linalg import Discretizer
+
+        self.lag = lag
+        self.axes = [i for i, w in enumerate(lag.wn) if w > 0]
+        k = len(self.axes)
+        M = np.zeros((2 * k, 2 * k))
+        N = np.zeros((2 * k, 3))
+        for j, i in enumerate(self.axes):
+            wn, z = lag.wn[i], lag.zeta[i]
+            M[2 * j, 2 * j + 1] = 1.0
+            M[2 * j + 1, 2 * j] = -wn * wn
+            M[2 * j + 1, 2 * j + 1] = -2.0 * z * wn
+            N[2 * j + 1, i] = wn * wn
+        self._disc = Discretizer(M, N) if k else None
+        self.s = np.zeros(2 * k)
+        self.out = np.zeros(3)
+        self.rate = np.zeros(3)  # d/dt of ``out`` on lagged axes
+        self._u = None
+
+    def reset(self, u) -> None:
+        u = np.asarray(u, dtype=float)
+        for j, i in enumerate(self.axes):
+            self.s[2 * j] = u[i]
+            self.s[2 * j + 1] = 0.0
+        self.out = u.copy()
+        self._u = u.copy()
+
+    def rebase(self, u) -> None:
+        self._u = np.asarray(u, dtype=float).copy()
+
+    def step(self, dt: float, u) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        if self._u is None:
+            self.reset(u)
+            return self.out
+        out = u.copy()
+        if self._disc is not None:
+            phi, g0, g1 = self._disc(dt)
+            self.s = phi @ self.s + g0 @ self._u + g1 @ (u - self._u)
+            for j, i in enumerate(self.axes):
+                out[i] = self.s[2 * j]
+                self.rate[i] = self.s[2 * j + 1]
+        self.out = out
+        self._u = u.copy()
+        return out
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """What the vehicle can achieve: the autopilot's tilt limit and its thrust range.
+
+    PX4 (MPC_TILTMAX_AIR) and ArduPilot (ANGLE_MAX) scale the horizontal demand
+    down to fit the tilt limit, keeping the vertical one; the thrust cannot go below
+    a floor (``az_max``, NED: the most downward acceleration) nor above the motors'
+    maximum (``az_min``).  The estimators use it so that a command the vehicle cannot
+    follow is not read as more attack (integrator wind-up through saturation).
+    """
+
+    max_tilt: float = np.radians(45.0)  # [rad]
+    az_min: float = -np.inf  # [m/s^2], NED (up is negative)
+    az_max: float = 0.95 * 9.80665
+
+    def clip(self, a: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
+        a = np.asarray(a, dtype=float).copy()
+        a[2] = min(max(a[2], self.az_min), self.az_max)
+        h = float(np.hypot(a[0], a[1]))
+        lim = (gravity - a[2]) * np.tan(self.max_tilt)
+        if h > lim > 0:
+            a[:2] *= lim / h
+        return a
