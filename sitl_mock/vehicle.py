@@ -27,6 +27,7 @@ This module never imports mavguard: it is the other side of the wire.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import select
@@ -86,6 +87,23 @@ DECODE_COUNTERS = ("datagrams", "frames", "bad_prefix", "bad_crc", "malformed", 
                    "unknown", "unsigned", "bad_signature")
 
 
+class _VerifyingMAVLink(M.MAVLink):
+    """pymavlink's parser, but a frame's signature is checked before its timestamp is stored.
+
+    pymavlink records a stream's signing timestamp before it compares the signature, so
+    one forged frame with a future timestamp would make the genuine sender's next frames
+    look like replays.  Here only a verified frame moves the stream's timestamp on.
+    """
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent):
+        h = hashlib.sha256()
+        h.update(self.signing.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return super().check_signature(msgbuf, srcSystem, srcComponent)
+
+
 class Decoder:
     """Decode one UDP datagram at a time with pymavlink's robust parser.
 
@@ -99,7 +117,7 @@ class Decoder:
     """
 
     def __init__(self, signing_key: Optional[bytes] = None):
-        self.mav = M.MAVLink(None)
+        self.mav = _VerifyingMAVLink(None)
         self.mav.robust_parsing = True
         if signing_key is not None:
             self.mav.signing.secret_key = signing_key
@@ -268,27 +286,53 @@ class ParamTable:
 # --------------------------------------------------------------------------------------
 
 class Ramp:
-    """A straight-line target from ``start`` to ``goal`` at ``speed`` (pos + vel ff)."""
+    """A straight-line target from ``start`` to ``goal``: a trapezoidal speed profile.
 
-    def __init__(self, start: Sequence[float], goal: Sequence[float], speed: float, t0: float):
+    It accelerates at ``accel`` to ``speed``, cruises and decelerates to stop at the
+    goal, and hands the controller position, velocity and acceleration feed-forward,
+    as an autopilot's trajectory generator does (no overshoot from a velocity step).
+    """
+
+    def __init__(self, start: Sequence[float], goal: Sequence[float], speed: float, t0: float,
+                 accel: float = 2.0):
         self.start = tuple(start)
         self.goal = tuple(goal)
         d = [g - s for g, s in zip(goal, start)]
         self.dist = math.sqrt(sum(c * c for c in d))
         self.dir = tuple(c / self.dist for c in d) if self.dist > 1e-9 else (0.0, 0.0, 0.0)
-        self.speed = max(1e-3, float(speed))
+        self.accel = a = max(1e-3, float(accel))
+        vmax = max(1e-3, float(speed))
+        t_a = vmax / a
+        if a * t_a * t_a > self.dist:  # never reaches cruise speed
+            vmax = math.sqrt(a * self.dist)
+            t_a = vmax / a
+        self.vmax, self.t_a = vmax, t_a
+        self.t_c = max(0.0, (self.dist - a * t_a * t_a) / vmax)
+        self.T = 2 * t_a + self.t_c
         self.t0 = t0
 
-    def at(self, t: float) -> tuple[Vec3, Vec3]:
-        s = self.speed * (t - self.t0)
-        if s >= self.dist:
-            return self.goal, (0.0, 0.0, 0.0)
-        p = tuple(self.start[i] + self.dir[i] * s for i in range(3))
-        v = tuple(self.dir[i] * self.speed for i in range(3))
-        return p, v
+    def profile(self, tau: float) -> tuple[float, float, float]:
+        """(distance, speed, acceleration) along the line at ``tau`` after the start."""
+        a, t_a, t_c, vmax = self.accel, self.t_a, self.t_c, self.vmax
+        if tau <= 0:
+            return 0.0, 0.0, 0.0
+        if tau < t_a:
+            return 0.5 * a * tau * tau, a * tau, a
+        if tau < t_a + t_c:
+            return 0.5 * a * t_a * t_a + vmax * (tau - t_a), vmax, 0.0
+        if tau < self.T:
+            r = self.T - tau
+            return self.dist - 0.5 * a * r * r, a * r, -a
+        return self.dist, 0.0, 0.0
+
+    def at(self, t: float) -> tuple[Vec3, Vec3, Vec3]:
+        s, v, a = self.profile(t - self.t0)
+        e = self.dir
+        return (tuple(self.start[i] + e[i] * s for i in range(3)), tuple(e[i] * v for i in range(3)),
+                tuple(e[i] * a for i in range(3)))
 
     def done(self, t: float) -> bool:
-        return self.speed * (t - self.t0) >= self.dist
+        return t - self.t0 >= self.T
 
 
 # --------------------------------------------------------------------------------------
@@ -611,7 +655,7 @@ class _Stream:
 
     def __init__(self, interval_us: int, now_us: int):
         self.interval_us = interval_us
-        self.next_us = _align(now_us, interval_us)
+        self.next_us = _align(now_us + 1, interval_us)  # the first sample after now
 
 
 def _align(now_us: int, interval_us: int) -> int:
@@ -696,6 +740,7 @@ class Vehicle:
         self._sp_cache: Optional[Setpoint] = None
         self._noise_cache: tuple[int, Optional[State]] = (-1, None)
         self._boot_wall = time.time()
+        self._send(self._build(M.MAVLINK_MSG_ID_HEARTBEAT))  # announce at boot, then at 1 Hz
         self.statustext("%s mock ready" % ("PX4" if self.face.name == "px4" else "ArduCopter"),
                         M.MAV_SEVERITY_INFO)
 
@@ -880,8 +925,8 @@ class Vehicle:
         return self._cached(key, lambda: Setpoint(self.hold_position, yaw=self.hold_yaw))
 
     def _ramp_setpoint(self) -> Setpoint:
-        p, v = self.ramp.at(self.t)
-        return Setpoint(p, v, yaw=self.hold_yaw)
+        p, v, a = self.ramp.at(self.t)
+        return Setpoint(p, v, a, yaw=self.hold_yaw)
 
     _cache_key = None
     _cache_sp: Setpoint = HOLD
