@@ -681,7 +681,7 @@ class Vehicle:
         self.t_us = 0
         self.steps = 0
         self.outbox: list[bytes] = []
-        self.counters = {"commands": 0, "commands_unsupported": 0, "commands_ignored": 0,
+        self.counters = {"commands": 0, "commands_unsupported": 0,
                          "setpoints": 0, "setpoints_rejected": 0, "setpoints_ignored": 0,
                          "params_unknown": 0, "messages_ignored": 0, "not_for_us": 0,
                          "tx_messages": 0, "clock_slips": 0}

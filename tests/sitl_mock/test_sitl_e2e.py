@@ -317,3 +317,24 @@ def test_signing_defeats_the_attacker(sitl_vehicle, sitl_attacker, tmp_path):
     assert ac["setpoints_tampered"] > 0 and ac["setpoints_unsignable"] == ac["setpoints_tampered"]
     assert vc["bad_signature"] >= ac["setpoints_tampered"] - 1 and vc["setpoints"] == 0
     assert math.dist((last.x, last.y, last.z), p_d) < 1e-3  # the tampered setpoints never landed
+
+
+def test_udpout_links_vehicle_sends_to_attacker_which_sends_to_the_client(sitl_vehicle, sitl_attacker):
+    """The other URL form on every hop: the ground side and the vehicle are the listeners' peers."""
+    from pymavlink import mavutil
+
+    client = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
+    cport = client.port.getsockname()[1]
+    try:
+        atk = sitl_attacker("udpin:127.0.0.1:0", upstream=f"udpout:127.0.0.1:{cport}")
+        dport = int(atk.ready["downstream"].rsplit(":", 1)[1])
+        veh = sitl_vehicle("ardupilot", speed=SPEED, link=f"udpout:127.0.0.1:{dport}")
+        assert veh.link == f"udpout:127.0.0.1:{dport}"
+        hb = client.wait_heartbeat(timeout=10)
+        assert hb is not None and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA
+        client.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                     *([math.nan] * 6))
+        av = client.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=5)
+        assert av is not None and av.capabilities & M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    finally:
+        client.close()
