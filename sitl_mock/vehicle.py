@@ -873,7 +873,7 @@ class Vehicle:
                 timeout = prm.get("GUID_TIMEOUT")
                 if (self.external is not None and self.external_kind in ("vel", "acc", "posvel")
                         and self.last_external_t is not None and t - self.last_external_t > timeout):
-                    self._guided_stop("guided timeout")
+                    self._guided_stop("GUID_TIMEOUT", announce=True)
         # takeoff / land / rtl progress
         if beh == "takeoff" and self.ramp is not None and not self.on_ground:
             p = self.plant.state.position
@@ -992,11 +992,12 @@ class Vehicle:
                         M.MAV_SEVERITY_WARNING)
         self._enter_mode(target)
 
-    def _guided_stop(self, why: str) -> None:
+    def _guided_stop(self, why: str, announce: bool = False) -> None:
         s = self.plant.state
         self.external = Setpoint(s.position, yaw=s.attitude[2])
         self.external_kind = "pos"
-        self.statustext(f"Guided: stopping ({why})", M.MAV_SEVERITY_WARNING)
+        if announce:
+            self.statustext(f"Guided: stopping ({why})", M.MAV_SEVERITY_WARNING)
 
     def arm(self) -> int:
         if self.armed:
@@ -1253,6 +1254,8 @@ class Vehicle:
     def _command(self, m, cmd: int, p: tuple) -> Optional[int]:
         nan = math.isnan
         if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if nan(p[0]):
+                return M.MAV_RESULT_DENIED
             if p[0] >= 0.5:
                 return self.arm()
             return self.disarm(force=(not nan(p[1]) and int(p[1]) == FORCE_MAGIC))
@@ -1316,8 +1319,8 @@ class Vehicle:
         s = self.true_state
         p = s.position
         if isinstance(self.face, Px4Face):
-            # param7: AMSL altitude; NaN: MIS_TAKEOFF_ALT above home
-            if math.isnan(alt):
+            # param7: AMSL altitude; NaN (or not above home): MIS_TAKEOFF_ALT above home
+            if math.isnan(alt) or alt <= self.config.home_alt:
                 z = self.home[2] - self.params.get("MIS_TAKEOFF_ALT")
             else:
                 z = self.home[2] - (alt - self.config.home_alt)
