@@ -27,9 +27,17 @@ Verdict per sample:
 
 Persistence (hysteresis): a condition must hold for ``t_on`` seconds of vehicle
 time to become true and be absent for ``t_off`` seconds to become false, so one
-noisy sample cannot flip the verdict.  |e_p| and |x_tilde| are low-pass filtered
-(time constant ``tau``) before the thresholds, which scales their noise down by
-about sqrt(dt / (2 tau)).
+noisy sample cannot flip the verdict.
+
+Noise: e_p and x_tilde_p (vectors) are low-pass filtered (time constant ``tau``)
+before their norms meet the thresholds.  A first-order filter sampled every dt,
+k = 1 - exp(-dt / tau), leaves white noise of std s with std s sqrt(k / (2 - k)); the
+norm of three such axes stays below 5 sqrt(3) of that with overwhelming
+probability, so each threshold in use is
+    max(eps, 5 sqrt(3) s sqrt(k / (2 - k)))
+with s the position noise of the telemetry (x_tilde_p carries the position noise
+almost unfiltered: the UIO's position estimate is a slow complementary filter).
+``thresholds`` reports the values in force.
 """
 
 from __future__ import annotations
@@ -78,11 +86,23 @@ class DetectorConfig:
     warmup: float = 1.0  # no verdict during the first seconds after a (re)start [s]
 
 
+def noise_threshold(eps: float, sigma: float, dt: float, tau: float) -> float:
+    """The threshold actually used for a filtered 3-vector norm (see the module doc)."""
+    if sigma <= 0:
+        return eps
+    k = 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0
+    return max(eps, 5.0 * math.sqrt(3.0) * sigma * math.sqrt(k / (2.0 - k)))
+
+
 class Detector:
     """``update(dt, e_p, x_tilde, r, compensating)`` -> flag; keeps the evidence."""
 
-    def __init__(self, config: DetectorConfig | None = None):
+    def __init__(self, config: DetectorConfig | None = None, sigma_p: float = 0.0, rate: float = 50.0):
         self.cfg = config or DetectorConfig()
+        c = self.cfg
+        self.thresholds = {"eps": noise_threshold(c.eps, sigma_p, 1.0 / rate, c.tau),
+                           "eps_x": noise_threshold(c.eps_x, sigma_p, 1.0 / rate, c.tau),
+                           "r": c.r_threshold}
         c = self.cfg
         self._attack = Persistent(c.t_on, c.t_off)
         self._uio = Persistent(c.t_on, c.t_off)
@@ -95,6 +115,8 @@ class Detector:
         self._track.reset()
         self.ep_f = 0.0
         self.xt_f = 0.0
+        self._ep = np.zeros(3)
+        self._xt = np.zeros(3)
         self.flag = SAFE
         self.compensated = False
         self.attack = False
@@ -111,18 +133,21 @@ class Detector:
         c = self.cfg
         self.elapsed += dt
         k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
-        self.ep_f += k * (float(np.linalg.norm(e_p)) - self.ep_f)
-        self.xt_f += k * (float(np.linalg.norm(x_tilde[:3])) - self.xt_f)
+        self._ep += k * (np.asarray(e_p, dtype=float) - self._ep)
+        self._xt += k * (np.asarray(x_tilde[:3], dtype=float) - self._xt)
+        self.ep_f = float(np.linalg.norm(self._ep))
+        self.xt_f = float(np.linalg.norm(self._xt))
         if self.elapsed < c.warmup:
             return self.flag
-        self.evidence = r > c.r_threshold
-        self.attack = self._attack.update(dt, r > c.r_threshold)
-        uio = self._uio.update(dt, self.xt_f > c.eps_x)
-        track = self._track.update(dt, self.ep_f > c.eps)
+        self.evidence = r > self.thresholds["r"]
+        th = self.thresholds
+        self.attack = self._attack.update(dt, r > th["r"])
+        uio = self._uio.update(dt, self.xt_f > th["eps_x"])
+        track = self._track.update(dt, self.ep_f > th["eps"])
         self.aud = uio or (track and not self.attack)
         if self.attack:
             self.flag = AUD_AND_ATTACK if uio else ATTACK
         else:
             self.flag = AUD if self.aud else SAFE
-        self.compensated = bool(self.attack and compensating and self.ep_f <= c.eps)
+        self.compensated = bool(self.attack and compensating and self.ep_f <= th["eps"])
         return self.flag

@@ -37,7 +37,7 @@ import numpy as np
 from .detector import ATTACK, AUD_AND_ATTACK, Detector, DetectorConfig
 from .interval import IntervalObserver
 from .ismsc import ISMSC
-from .lagaware import LagAwareEstimator, attitude_accel
+from .lagaware import LagAwareDesign, LagAwareEstimator, attitude_accel
 from .linalg import as_vector
 from .model import Envelope, LagFilter, Reference, VehicleModel
 from .rao import RAO
@@ -50,11 +50,14 @@ DELIVERY = ("accel", "offset")
 @dataclass
 class EngineConfig:
     model: VehicleModel
-    gains: dict  # {"uio": {R, H, L}, "interval": {Psi}, "rao": {L, H1, H2, Gamma}}
+    gains: dict  # {"uio": {R, H, L}, "interval": {Psi}, "rao": {L, H1, H2, Gamma}} (gains.py)
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     compensation: str = "ismsc"
     estimator: str = "rao"  # "rao" (Theorem 3) or "lagaware" (lagaware.py)
+    lagaware: LagAwareDesign = field(default_factory=LagAwareDesign)
+    attack_omega: float = 0.0  # known harmonic attack frequency for the lag-aware filter
     latency: float = 0.0  # guard -> vehicle setpoint latency to predict across [s]
+    predict: str = "full"  # extrapolate the lag-aware estimate across the hold: full | harmonic | none
     delivery: str = "accel"
     rho: float = 2.0  # ISMSC modulation gain [m/s^2]
     phi: float = 0.2  # ISMSC boundary layer [m/s]
@@ -64,6 +67,7 @@ class EngineConfig:
     noise_k: float = 4.0  # noise bound = noise_k * sigma in the interval observer
     accel_allowance: np.ndarray = field(default_factory=lambda: np.full(3, 0.05))
     max_gap: float = 1.0  # [s]
+    rate: float = 50.0  # nominal telemetry rate [Hz] (noise thresholds)
     envelope: Optional[Envelope] = None  # None: the vehicle follows any command
     # |F_hat| beyond this (per axis, m/s^2) engages compensation before r confirms;
     # None: 3x what a bounded AUD along B plus the acceleration allowance explains.
@@ -114,10 +118,13 @@ class Engine:
         self.interval = IntervalObserver(g["interval"]["Psi"], self.model.D, self.model.dd_lower,
                                          self.model.dd_upper, noise_bound=n_bar, accel_bound=m_bar)
         self.rao = RAO(**{k: g["rao"][k] for k in ("L", "H1", "H2", "Gamma")})
-        self.lagaware = LagAwareEstimator(g["lagaware"]) if config.estimator == "lagaware" else None
+        self.lagaware = None
+        if config.estimator == "lagaware":
+            self.lagaware = LagAwareEstimator(self.model.lag.wn, self.model.lag.zeta,
+                                              config.attack_omega, config.lagaware)
         self.ismsc = ISMSC(config.rho, config.phi, config.u_max,
                            switching=config.compensation == "ismsc")
-        self.detector = Detector(config.detector)
+        self.detector = Detector(config.detector, config.sigma_p, config.rate)
         self.lag_fwd = LagFilter(self.model.lag)
         self.lag_ref = LagFilter(self.model.lag)
         self.t: Optional[float] = None
@@ -231,7 +238,8 @@ class Engine:
         F_hat = self.F_hat
         if self.lagaware is not None:
             # hold until the next sample: aim at the middle of it, plus the link latency
-            F_hat = self.lagaware.predict(0.5 * dt + self.cfg.latency)
+            tau = 0.5 * dt + self.cfg.latency if self.cfg.predict != "none" else 0.0
+            F_hat = self.lagaware.predict(tau, ramp=self.cfg.predict == "full")
         self.u_c = self.ismsc.step(dt, x[3:], a0, F_hat) if self.ismsc.active else np.zeros(3)
         # The forwarded setpoint changes now: the expected acceleration jumps with it.
         u_next = self._expected(x, self.forward(ref, t))

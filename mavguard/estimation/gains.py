@@ -43,8 +43,6 @@ def save_gains(path, gains: dict, meta: dict) -> None:
     doc = {"format": FORMAT, "meta": _jsonable(meta)}
     for obs, shapes in SHAPES.items():
         doc[obs] = {k: _jsonable(np.asarray(gains[obs][k])) for k in shapes}
-    if "lagaware" in gains:
-        doc["lagaware"] = _jsonable(gains["lagaware"])
     Path(path).write_text(json.dumps(doc, indent=1) + "\n")
 
 
@@ -63,11 +61,6 @@ def parse_gains(doc: dict, source: str = "gains") -> dict:
                 out[obs][k] = as_matrix(doc[obs][k], shape, f"{obs}.{k}")
             except ShapeError as exc:
                 raise GainsError(f"{source}: {exc}") from None
-    if "lagaware" in doc:
-        axes = doc["lagaware"]
-        if not isinstance(axes, list) or len(axes) != 3 or not all(isinstance(a, dict) and "K" in a for a in axes):
-            raise GainsError(f"{source}: lagaware gains must be three per-axis objects with K")
-        out["lagaware"] = axes
     return out
 
 

@@ -21,9 +21,11 @@ This estimator models, per axis i (decoupled, NED):
     F'  = Fd,  Fd' = w_F        the attack at the command level, locally a ramp
     h'' = -omega^2 h            optional: a harmonic attack of known frequency
 
-measured y = [p, v].  The gain is the steady-state Kalman gain of this model
-(computed by ``mavguard design``), and the observer is sampled exactly for each
-measured step like the others.  ``F_hat`` is the attack at the command level, not
+measured y = [p, v] (and, from ATTITUDE, [g, g']).  It is a discrete-time Kalman
+filter of this model, predicted exactly over each measured step (first-order hold
+on a_nom, Van Loan for the process noise) and updated with the sample: a
+continuous-time observer fed with interpolated samples cannot follow a lag that
+is faster than the telemetry (15 rad/s against 10 Hz).  ``F_hat`` is the attack at the command level, not
 lagged, so -F_hat cancels it where it enters: in the setpoint.  ``predict(tau)``
 extrapolates it along its ramp, to the middle of the next hold interval plus the
 link latency.
@@ -31,9 +33,11 @@ link latency.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from .linalg import Discretizer, as_matrix, as_vector
+from .linalg import Discretizer, as_vector, expm
 
 
 def axis_model(wn: float, zeta: float, omega: float = 0.0, attitude: bool = False):
@@ -80,38 +84,110 @@ def axis_model(wn: float, zeta: float, omega: float = 0.0, attitude: bool = Fals
     return M, N, C, names
 
 
+@dataclass
+class LagAwareDesign:
+    """Noise and process intensities of the lag-aware Kalman filter (docs/theory.md, section 7)."""
+
+    sigma_p: float = 0.002  # position noise per sample [m] (floored: never 0)
+    sigma_v: float = 0.005  # velocity noise [m/s]
+    sigma_g: float = 0.05  # attitude-derived acceleration noise [m/s^2]
+    sigma_gd: float = 0.3  # its rate [m/s^3]
+    q_attack: float = 1.0e4  # attack jerk intensity [(m/s^3)^2 s]: how fast F may change
+    q_harmonic: float = 1.0e3  # harmonic attack state intensity
+    q_model: float = 1.0e-2  # acceleration model error [(m/s^2)^2 s]
+    q_lag: float = 1.0  # lag model error on g' [(m/s^3)^2 s]
+    q_pos: float = 1.0e-6  # position model error [m^2/s]
+
+
+class _Axis:
+    """A discrete-time Kalman filter of one axis, sampled exactly at each measured step."""
+
+    def __init__(self, wn: float, zeta: float, omega: float, d: LagAwareDesign):
+        M, N, C4, names = axis_model(wn, zeta, omega, attitude=wn > 0)
+        self.names = names
+        self.idx = {n: j for j, n in enumerate(names)}
+        n = len(names)
+        self.n = n
+        self.lagged = wn > 0
+        self.omega = omega
+        self.C = C4  # rows p, v (and g, g' on a lagged axis)
+        Q = np.zeros((n, n))
+        k = self.idx
+        Q[k["p"], k["p"]] = d.q_pos
+        Q[k["v"], k["v"]] = d.q_model
+        Q[k["Fd"], k["Fd"]] = d.q_attack
+        if "gd" in k:
+            Q[k["gd"], k["gd"]] = d.q_lag
+        if "hd" in k:
+            Q[k["hd"], k["hd"]] = d.q_harmonic
+        self.R = np.diag(np.square([d.sigma_p, d.sigma_v, d.sigma_g, d.sigma_gd][:C4.shape[0]]))
+        self.M, self.Qc = M, Q
+        self._disc = Discretizer(M, N)
+        self._qd: dict[int, np.ndarray] = {}
+        self.s = np.zeros(n)
+        self.P = np.eye(n)
+        self.u = None
+
+    def _Qd(self, dt: float) -> np.ndarray:
+        """Van Loan: expm([[-M, Qc], [0, M']] dt) = [[., F12], [0, F22]], Qd = F22' F12."""
+        key = int(round(dt * 1e6))
+        q = self._qd.get(key)
+        if q is None:
+            n = self.n
+            Z = np.zeros((2 * n, 2 * n))
+            Z[:n, :n] = -self.M * dt
+            Z[:n, n:] = self.Qc * dt
+            Z[n:, n:] = self.M.T * dt
+            E = expm(Z)
+            q = E[n:, n:].T @ E[:n, n:]
+            q = 0.5 * (q + q.T)
+            if len(self._qd) > 64:
+                self._qd.clear()
+            self._qd[key] = q
+        return q
+
+    def reset(self, p: float, v: float, P0: np.ndarray) -> None:
+        self.s[:] = 0.0
+        self.s[self.idx["p"]] = p
+        self.s[self.idx["v"]] = v
+        self.P = P0.copy()
+        self.u = None
+
+    def step(self, dt: float, z: np.ndarray, u: float) -> None:
+        if self.u is None or dt <= 0:
+            self.u = u
+            return
+        phi, g0, g1 = self._disc(dt)
+        # predict (first-order hold on the known input)
+        self.s = phi @ self.s + g0[:, 0] * self.u + g1[:, 0] * (u - self.u)
+        self.P = phi @ self.P @ phi.T + self._Qd(dt)
+        self.u = u
+        # update with the rows measured this sample
+        m = z.size
+        C = self.C[:m]
+        R = self.R[:m, :m]
+        S = C @ self.P @ C.T + R
+        K = np.linalg.solve(S, C @ self.P).T
+        self.s = self.s + K @ (z - C @ self.s)
+        IKC = np.eye(self.n) - K @ C
+        self.P = IKC @ self.P @ IKC.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+
+
 class LagAwareEstimator:
     """``step(dt, y, a_nom, lag_meas=None)``; keeps ``F_hat`` (command level) and ``F_dot``.
 
-    ``lag_meas`` (3x2, optional): the attack's share of the achieved acceleration and
-    its rate per axis, [g, g'], measured from ATTITUDE (``attitude_accel``).  Axes
-    with a lag then use the gain designed for the four measurements; without it
-    (no ATTITUDE, or an axis without lag) the position/velocity gain.
+    ``lag_meas`` (3x2, or a function of the vertical estimate returning one): the
+    attack's share of the achieved acceleration and its rate per axis, [g, g'],
+    measured from ATTITUDE (``attitude_accel``).  A lagged axis uses it when given;
+    without it the filter runs on position and velocity alone.
     """
 
-    def __init__(self, axes: list[dict]):
-        """``axes``: three dicts with wn, zeta, omega, the gain K (n x 2) and optionally
-        K_att (n x 4), the gain when the lag states are measured."""
-        if len(axes) != 3:
-            raise ValueError("the lag-aware estimator needs one model per axis (3)")
-        self.axes = []
-        for i, ax in enumerate(axes):
-            wn, zeta, omega = float(ax.get("wn", 0.0)), float(ax.get("zeta", 0.7)), float(ax.get("omega", 0.0))
-            modes = {}
-            for mode, key, att in (("pv", "K", False), ("att", "K_att", True)):
-                if key not in ax or (att and wn <= 0):
-                    continue
-                M, N, C, names = axis_model(wn, zeta, omega, attitude=att)
-                K = as_matrix(ax[key], (len(names), C.shape[0]), f"lag-aware {key}[{i}]")
-                Mo = M - K @ C
-                if np.max(np.linalg.eigvals(Mo).real) >= 0:
-                    raise ValueError(f"lag-aware estimator axis {i} ({mode}) is not stable with its gain")
-                modes[mode] = Discretizer(Mo, np.hstack([N, K]))
-            if "pv" not in modes:
-                raise ValueError(f"lag-aware estimator axis {i} has no position/velocity gain K")
-            idx = {n: j for j, n in enumerate(axis_model(wn, zeta, omega)[3])}
-            self.axes.append({"modes": modes, "s": np.zeros(len(idx)), "idx": idx, "w": None,
-                              "lagged": wn > 0})
+    def __init__(self, wn, zeta, omega: float = 0.0, design: LagAwareDesign | None = None):
+        d = design or LagAwareDesign()
+        wn = as_vector(wn, 3, "lag wn")
+        zeta = as_vector(zeta, 3, "lag zeta")
+        self.design = d
+        self.axes = [_Axis(float(wn[i]), float(zeta[i]), float(omega), d) for i in range(3)]
         self.F_hat = np.zeros(3)
         self.F_dot = np.zeros(3)
         self.harmonic = np.zeros(3)
@@ -120,24 +196,24 @@ class LagAwareEstimator:
     def reset(self, y) -> None:
         y = as_vector(y, 6, "y")
         for i, ax in enumerate(self.axes):
-            ax["s"][:] = 0.0
-            ax["s"][ax["idx"]["p"]] = y[i]
-            ax["s"][ax["idx"]["v"]] = y[3 + i]
-            ax["w"] = None
+            P0 = np.diag([self.design.sigma_p ** 2, self.design.sigma_v ** 2] + [1.0] * (ax.n - 2))
+            if "F" in ax.idx:
+                P0[ax.idx["F"], ax.idx["F"]] = 1.0e2
+            ax.reset(y[i], y[3 + i], P0)
         self.F_hat[:] = 0.0
         self.F_dot[:] = 0.0
         self.harmonic[:] = 0.0
 
     def rebase(self, a_nom) -> None:
         for i, ax in enumerate(self.axes):
-            if ax["w"] is not None:
-                ax["w"][0] = float(a_nom[i])
+            if ax.u is not None:
+                ax.u = float(a_nom[i])
 
     def step(self, dt: float, y, a_nom, lag_meas=None) -> np.ndarray:
-        """Advance over ``dt``.  ``lag_meas`` is a (3x2) array or a function of the
-        updated vertical estimate (a_z expected, F_hat_z) returning one: the attitude
-        gives the horizontal acceleration only once the thrust, i.e. the vertical
-        acceleration, is known, so the vertical axis (never lagged) is updated first."""
+        """Advance over ``dt``.  The attitude gives the horizontal acceleration only
+        once the thrust, i.e. the vertical acceleration, is known, so the vertical
+        axis (never lagged) is updated first and a callable ``lag_meas`` gets the
+        updated vertical expectation a_z = a_nom_z + F_hat_z."""
         y = np.asarray(y, dtype=float)
         a_nom = np.asarray(a_nom, dtype=float)
         self.used_attitude = False
@@ -145,38 +221,32 @@ class LagAwareEstimator:
         for i in (2, 0, 1):
             if i != 2 and callable(meas):
                 meas = meas(a_nom[2] + self.F_hat[2])
-            self._step_axis(i, dt, y, a_nom, None if callable(meas) else meas)
+            ax = self.axes[i]
+            z = [y[i], y[3 + i]]
+            if ax.lagged and meas is not None and not callable(meas):
+                z += [float(meas[i][0]), float(meas[i][1])]
+                self.used_attitude = True
+            ax.step(dt, np.array(z), float(a_nom[i]))
+            k = ax.idx
+            h = ax.s[k["h"]] if "h" in k else 0.0
+            self.harmonic[i] = h
+            self.F_hat[i] = ax.s[k["F"]] + h
+            self.F_dot[i] = ax.s[k["Fd"]] + (ax.s[k["hd"]] if "hd" in k else 0.0)
         return self.F_hat
 
-    def _step_axis(self, i: int, dt: float, y, a_nom, lag_meas) -> None:
-        ax = self.axes[i]
-        use_att = lag_meas is not None and "att" in ax["modes"]
-        w = [a_nom[i], y[i], y[3 + i]]
-        if use_att:
-            w += [float(lag_meas[i][0]), float(lag_meas[i][1])]
-        w = np.array(w)
-        prev = ax["w"]
-        if prev is None or dt <= 0:
-            if prev is None:
-                ax["s"][ax["idx"]["p"]] = y[i]
-                ax["s"][ax["idx"]["v"]] = y[3 + i]
-            ax["w"] = w
-            return
-        if prev.size != w.size:  # the measurement set changed: hold what is new
-            prev = np.concatenate([prev[:3], w[3:]]) if w.size > prev.size else prev[:3]
-        phi, g0, g1 = ax["modes"]["att" if use_att else "pv"](dt)
-        ax["s"] = phi @ ax["s"] + g0 @ prev + g1 @ (w - prev)
-        ax["w"] = w
-        self.used_attitude |= use_att
-        idx = ax["idx"]
-        h = ax["s"][idx["h"]] if "h" in idx else 0.0
-        self.harmonic[i] = h
-        self.F_hat[i] = ax["s"][idx["F"]] + h
-        self.F_dot[i] = ax["s"][idx["Fd"]] + (ax["s"][idx["hd"]] if "hd" in idx else 0.0)
-
-    def predict(self, tau: float) -> np.ndarray:
-        """F_hat extrapolated ``tau`` seconds ahead along its ramp (and harmonic)."""
-        return self.F_hat + self.F_dot * tau
+    def predict(self, tau: float, ramp: bool = True) -> np.ndarray:
+        """F_hat extrapolated ``tau`` seconds ahead: the harmonic part exactly along its
+        known frequency, the rest along its estimated ramp when ``ramp``."""
+        out = np.empty(3)
+        for i, ax in enumerate(self.axes):
+            k = ax.idx
+            f = ax.s[k["F"]] + (ax.s[k["Fd"]] * tau if ramp else 0.0)
+            if "h" in k:
+                w = ax.omega
+                h, hd = ax.s[k["h"]], ax.s[k["hd"]]
+                f += h * np.cos(w * tau) + hd / w * np.sin(w * tau)
+            out[i] = f
+        return out
 
 
 def attitude_accel(attitude, rates, vertical_accel: float, gravity: float = 9.80665):

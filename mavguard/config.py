@@ -1,0 +1,295 @@
+"""The guard's configuration: what it assumes about the vehicle, the link and the threat.
+
+One TOML file (``configs/guard.toml`` is the documented example), read once; every
+value has a default that works for the paper's vehicle (Table 4), so an empty file
+is valid.  All vectors are NED.  Unknown keys are errors (a typo must not silently
+fall back to a default in flight software).
+
+    [vehicle]        kp, kv (Eq. 5), lag_wn, lag_zeta (identified response lag),
+                     max_tilt_deg, az_min, az_max (what the vehicle can achieve)
+    [disturbance]    D (6x3) or its diagonal blocks D_p, D_v; lower, upper (Assumption 4)
+    [telemetry]      rate and the noise of LOCAL_POSITION_NED / ATTITUDE (1 sigma)
+    [detector]       eps, eps_x, tau, t_on, t_off, warmup (detector.py)
+    [estimator]      kind = "lagaware" | "rao", attack_omega and the Kalman intensities
+    [compensation]   mode = "none" | "estimate" | "ismsc", delivery, rho, phi, u_max, latency
+    [design]         the LMI regions used by ``mavguard design``
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from .estimation.detector import DetectorConfig
+from .estimation.engine import COMPENSATION, DELIVERY, EngineConfig
+from .estimation.lagaware import LagAwareDesign
+from .estimation.model import Envelope, ResponseLag, VehicleModel
+
+
+class ConfigError(ValueError):
+    """The configuration file is missing, malformed or inconsistent (the user's to fix)."""
+
+
+def _vec(value, n: int, name: str) -> list[float]:
+    if isinstance(value, (int, float)):
+        value = [value] * n
+    try:
+        out = [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be {n} numbers, got {value!r}") from None
+    if len(out) != n or not all(math.isfinite(v) for v in out):
+        raise ConfigError(f"{name} must be {n} finite numbers, got {value!r}")
+    return out
+
+
+@dataclass
+class VehicleSection:
+    kp: list = field(default_factory=lambda: [6.0, 6.0, 6.0])
+    kv: list = field(default_factory=lambda: [8.0, 8.0, 15.0])
+    lag_wn: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    lag_zeta: list = field(default_factory=lambda: [0.7, 0.7, 0.7])
+    limits: bool = True
+    max_tilt_deg: float = 45.0
+    az_min: Optional[float] = None
+    az_max: float = 0.95 * 9.80665
+
+
+@dataclass
+class DisturbanceSection:
+    D: Optional[list] = None
+    D_p: list = field(default_factory=lambda: [0.2, 0.2, 0.1])
+    D_v: list = field(default_factory=lambda: [0.2, 0.1, 0.1])
+    lower: list = field(default_factory=lambda: [-0.8, -0.8, -0.8])
+    upper: list = field(default_factory=lambda: [0.8, 0.8, 0.8])
+
+
+@dataclass
+class TelemetrySection:
+    rate: float = 50.0
+    sigma_p: float = 0.0
+    sigma_v: float = 0.0
+    sigma_att: float = 0.0
+    sigma_rate: float = 0.0
+    use_attitude: bool = True
+
+
+@dataclass
+class EstimatorSection:
+    kind: str = "lagaware"
+    attack_omega: float = 0.0
+    q_attack: float = 1.0e4
+    q_harmonic: float = 1.0e3
+    q_model: float = 1.0e-2
+    q_lag: float = 1.0
+
+
+@dataclass
+class CompensationSection:
+    mode: str = "ismsc"
+    delivery: str = "accel"
+    rho: float = 1.0
+    phi: Optional[float] = None  # None: rho / bandwidth (see sliding_bandwidth)
+    u_max: float = 150.0
+    latency: float = 0.0
+    noise_k: float = 4.0
+    accel_allowance: list = field(default_factory=lambda: [0.05, 0.05, 0.05])
+
+
+@dataclass
+class DesignSection:
+    uio_alpha: float = 1.0
+    uio_beta: float = 4.0
+    interval_alpha: float = 1.0
+    interval_beta: float = 6.0
+    rao_gamma: float = 10.0
+    rao_alpha: float = 1.0
+    rao_radius: float = 50.0
+
+
+SECTIONS = {"vehicle": VehicleSection, "disturbance": DisturbanceSection,
+            "telemetry": TelemetrySection, "detector": DetectorConfig,
+            "estimator": EstimatorSection, "compensation": CompensationSection,
+            "design": DesignSection}
+
+
+def _section(cls, table: dict, name: str):
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{name}] must be a table")
+    known = {f.name for f in fields(cls)}
+    extra = set(table) - known
+    if extra:
+        raise ConfigError(f"unknown key(s) in [{name}]: {', '.join(sorted(extra))} "
+                          f"(known: {', '.join(sorted(known))})")
+    try:
+        return cls(**table)
+    except TypeError as exc:
+        raise ConfigError(f"[{name}]: {exc}") from None
+
+
+@dataclass
+class GuardConfig:
+    vehicle: VehicleSection = field(default_factory=VehicleSection)
+    disturbance: DisturbanceSection = field(default_factory=DisturbanceSection)
+    telemetry: TelemetrySection = field(default_factory=TelemetrySection)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    estimator: EstimatorSection = field(default_factory=EstimatorSection)
+    compensation: CompensationSection = field(default_factory=CompensationSection)
+    design: DesignSection = field(default_factory=DesignSection)
+    source: Optional[str] = None
+
+    # -- construction ------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, doc: dict, source: Optional[str] = None) -> "GuardConfig":
+        extra = set(doc) - set(SECTIONS)
+        if extra:
+            raise ConfigError(f"unknown section(s): {', '.join(sorted(extra))} "
+                              f"(known: {', '.join(SECTIONS)})")
+        kw = {name: _section(c, doc.get(name, {}), name) for name, c in SECTIONS.items()}
+        cfg = cls(**kw, source=source)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def load(cls, path: Optional[str]) -> "GuardConfig":
+        """A config file, or the defaults when ``path`` is None."""
+        if path is None:
+            return cls.from_dict({})
+        p = Path(path)
+        try:
+            doc = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {str(p)!r} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+        except OSError as exc:
+            raise ConfigError(f"{p}: {exc.strerror}") from None
+        return cls.from_dict(doc, str(p))
+
+    def updated(self, section: str, **values) -> "GuardConfig":
+        """A copy with some values of one section replaced (validated again)."""
+        doc = self.to_dict()
+        doc[section].update(values)
+        return GuardConfig.from_dict(doc, self.source)
+
+    def to_dict(self) -> dict:
+        out = {}
+        for name in SECTIONS:
+            sec = getattr(self, name)
+            out[name] = {f.name: getattr(sec, f.name) for f in fields(sec)
+                         if getattr(sec, f.name) is not None}
+        return out
+
+    # -- checks ------------------------------------------------------------------
+    def validate(self) -> None:
+        v, d, t = self.vehicle, self.disturbance, self.telemetry
+        v.kp = _vec(v.kp, 3, "vehicle.kp")
+        v.kv = _vec(v.kv, 3, "vehicle.kv")
+        if min(v.kp) <= 0 or min(v.kv) <= 0:
+            raise ConfigError("vehicle.kp and vehicle.kv must be positive (the paper's Kp = -diag(kp))")
+        v.lag_wn = _vec(v.lag_wn, 3, "vehicle.lag_wn")
+        v.lag_zeta = _vec(v.lag_zeta, 3, "vehicle.lag_zeta")
+        if min(v.lag_wn) < 0 or min(v.lag_zeta) <= 0:
+            raise ConfigError("vehicle.lag_wn must be >= 0 and vehicle.lag_zeta > 0")
+        if not 0 < v.max_tilt_deg < 90:
+            raise ConfigError("vehicle.max_tilt_deg must be between 0 and 90 degrees")
+        if d.D is not None:
+            try:
+                D = np.array(d.D, dtype=float)
+            except (TypeError, ValueError):
+                raise ConfigError("disturbance.D must be a 6x3 matrix of numbers") from None
+            if D.ndim != 2 or D.shape[0] != 6:
+                raise ConfigError(f"disturbance.D must have 6 rows, got shape {D.shape}")
+            q = D.shape[1]
+        else:
+            d.D_p = _vec(d.D_p, 3, "disturbance.D_p")
+            d.D_v = _vec(d.D_v, 3, "disturbance.D_v")
+            q = 3
+        d.lower = _vec(d.lower, q, "disturbance.lower")
+        d.upper = _vec(d.upper, q, "disturbance.upper")
+        if any(lo > hi for lo, hi in zip(d.lower, d.upper)):
+            raise ConfigError("disturbance.lower must not exceed disturbance.upper")
+        if not t.rate > 0:
+            raise ConfigError("telemetry.rate must be positive")
+        for k in ("sigma_p", "sigma_v", "sigma_att", "sigma_rate"):
+            if getattr(t, k) < 0:
+                raise ConfigError(f"telemetry.{k} must be >= 0")
+        if self.estimator.kind not in ("lagaware", "rao"):
+            raise ConfigError(f"estimator.kind must be 'lagaware' or 'rao', got {self.estimator.kind!r}")
+        c = self.compensation
+        if c.mode not in COMPENSATION:
+            raise ConfigError(f"compensation.mode must be one of {', '.join(COMPENSATION)}, got {c.mode!r}")
+        if c.delivery not in DELIVERY:
+            raise ConfigError(f"compensation.delivery must be one of {', '.join(DELIVERY)}, got {c.delivery!r}")
+        if c.rho < 0 or (c.phi is not None and c.phi <= 0) or c.u_max <= 0:
+            raise ConfigError("compensation needs rho >= 0, phi > 0 and u_max > 0")
+        c.accel_allowance = _vec(c.accel_allowance, 3, "compensation.accel_allowance")
+
+    # -- what the estimation core needs -------------------------------------------
+    @property
+    def D(self) -> np.ndarray:
+        d = self.disturbance
+        if d.D is not None:
+            return np.array(d.D, dtype=float)
+        return np.vstack([np.diag(d.D_p), np.diag(d.D_v)])
+
+    def vehicle_model(self) -> VehicleModel:
+        v, d = self.vehicle, self.disturbance
+        return VehicleModel(kp=v.kp, kv=v.kv, D=self.D, dd_lower=d.lower, dd_upper=d.upper,
+                            lag=ResponseLag(tuple(v.lag_wn), tuple(v.lag_zeta)))
+
+    def envelope(self) -> Optional[Envelope]:
+        v = self.vehicle
+        if not v.limits:
+            return None
+        return Envelope(math.radians(v.max_tilt_deg), -math.inf if v.az_min is None else v.az_min, v.az_max)
+
+    def lag_aware_design(self) -> LagAwareDesign:
+        """The lag-aware filter's intensities.  The process intensities in the file are
+        for 50 Hz telemetry; below 50 Hz they scale with (rate / 50)^4, which keeps the
+        filter's bandwidth inside what the sampling can follow (measured in
+        docs/theory.md, section 7: without it the filter diverges at 10 Hz on the
+        paper's hybrid attack).  The noise floors keep the filter finite when the
+        telemetry is noise-free."""
+        t, e = self.telemetry, self.estimator
+        g = 9.80665
+        s = (min(t.rate, 50.0) / 50.0) ** 4
+        return LagAwareDesign(sigma_p=max(t.sigma_p, 0.002), sigma_v=max(t.sigma_v, 0.005),
+                              sigma_g=max(g * t.sigma_att, 0.05), sigma_gd=max(g * t.sigma_rate, 0.3),
+                              q_attack=e.q_attack * s, q_harmonic=e.q_harmonic * s, q_model=e.q_model,
+                              q_lag=e.q_lag)
+
+    def sliding_bandwidth(self) -> float:
+        """rho / phi, the ISMSC's linear gain inside its boundary layer [1/s].
+
+        Sampled at the telemetry rate it must stay below rate / 2 (rho/phi dt <= 0.5),
+        and the loop it closes runs through the vehicle's response lag, so it must
+        also stay well below that lag's bandwidth: a quarter of the slowest lagged wn.
+        """
+        bw = 0.5 * self.telemetry.rate
+        lagged = [w for w in self.vehicle.lag_wn if w > 0]
+        if lagged:
+            bw = min(bw, 0.25 * min(lagged))
+        return bw
+
+    def engine_config(self, gains: dict, compensation: Optional[str] = None) -> EngineConfig:
+        """The estimation chain's configuration, with these LMI gains."""
+        t, c, e = self.telemetry, self.compensation, self.estimator
+        g = dict(gains)
+        model = self.vehicle_model()
+        phi = c.phi if c.phi is not None else (c.rho / self.sliding_bandwidth() if c.rho > 0 else 1.0)
+        return EngineConfig(model=model, gains=g, detector=self.detector,
+                            compensation=compensation or c.mode, estimator=e.kind,
+                            lagaware=self.lag_aware_design(), attack_omega=e.attack_omega,
+                            delivery=c.delivery, rho=c.rho, phi=phi, u_max=c.u_max,
+                            latency=c.latency, rate=t.rate, sigma_p=t.sigma_p, sigma_v=t.sigma_v,
+                            noise_k=c.noise_k, accel_allowance=np.array(c.accel_allowance),
+                            envelope=self.envelope())
+
+
+def config_summary(cfg: GuardConfig) -> dict[str, Any]:
+    return {"source": cfg.source, **cfg.to_dict()}
