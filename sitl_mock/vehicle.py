@@ -647,7 +647,11 @@ SENSORS = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | 
            | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
            | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_PREARM_CHECK)
 
-FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (disarm in flight)
+FORCE_MAGIC = 21196
+# Setpoints beyond these are refused as out of range (a quadrotor, not a rocket).
+SANE_POSITION = 1.0e5  # m
+SANE_VELOCITY = 100.0  # m/s
+SANE_ACCEL = 100.0  # m/s^2  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (disarm in flight)
 
 
 class _Stream:
@@ -684,7 +688,7 @@ class Vehicle:
         self.counters = {"commands": 0, "commands_unsupported": 0,
                          "setpoints": 0, "setpoints_rejected": 0, "setpoints_ignored": 0,
                          "params_unknown": 0, "messages_ignored": 0, "not_for_us": 0,
-                         "tx_messages": 0, "clock_slips": 0}
+                         "tx_messages": 0, "clock_slips": 0, "diverged": 0}
         prm = config.params
         self.model_params = prm
         ground = config.ground_z
@@ -832,10 +836,11 @@ class Vehicle:
                     self._lift_off()
         if not self.on_ground:
             self.plant.step(dt)
-            if self.ground_z is not None:
-                s = self.plant.state
-                if s.position[2] > self.ground_z:
-                    self._touch_down()
+            z = self.plant.state.position[2]
+            if not math.isfinite(z) or not all(map(math.isfinite, self.plant.state.velocity)):
+                self._diverged()
+            elif self.ground_z is not None and z > self.ground_z:
+                self._touch_down()
         self.t_us += STEP_US
         self.steps += 1
         if self.t_us >= self._next_due:
@@ -858,6 +863,24 @@ class Vehicle:
         self.statustext("Landing detected", M.MAV_SEVERITY_INFO)
         if self.mode in ("land", "rtl") and isinstance(self.face, ArduPilotFace):
             self.disarm("landed")
+
+    def _diverged(self) -> None:
+        """The plant's state is no longer finite: the vehicle is lost.  Put it back at rest
+        on the ground (or hovering, without a ground) at home, disarmed, and say so."""
+        self.counters["diverged"] += 1
+        p = self.home if self.ground_z is not None else self.hold_position
+        self.plant.reset(p if all(map(math.isfinite, p)) else (0.0, 0.0, 0.0), yaw=0.0)
+        self._sp_cache = None
+        self.statustext("Vehicle lost: state diverged, reset at home", M.MAV_SEVERITY_EMERGENCY)
+        if self.ground_z is not None:
+            self.on_ground = True
+            self.landed_since = self.t
+            self.armed = False
+            self._enter_mode(self.face.initial_mode() if not self.airborne_start else self.mode, announce=False)
+        else:
+            self.hold_position = p
+            self.external = None
+            self._enter_mode(self.mode, announce=False)
 
     def _slow_tick(self) -> None:
         t = self.t
@@ -1203,9 +1226,11 @@ class Vehicle:
         pos = (m.x, m.y, m.z) if pos_on else None
         vel = (m.vx, m.vy, m.vz) if vel_on else None
         acc = (m.afx, m.afy, m.afz) if acc_on else None
-        for vec in (pos, vel, acc):
+        for vec, limit in ((pos, SANE_POSITION), (vel, SANE_VELOCITY), (acc, SANE_ACCEL)):
             if vec is not None and not all(math.isfinite(c) for c in vec):
                 return None, "", "non-finite value"
+            if vec is not None and max(abs(c) for c in vec) > limit:
+                return None, "", "value out of range"
         yaw_now = self.yaw
         body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
         if body:
@@ -1542,7 +1567,15 @@ def serve(vehicle: Vehicle, link, speed: float, duration: Optional[float], stop:
         while vehicle.t_us + STEP_US <= target and n < 100:
             if end_us is not None and vehicle.t_us >= end_us:
                 break
-            vehicle.step()
+            try:
+                vehicle.step()
+            except Exception as exc:  # a bug must not take the vehicle off the link
+                errors = vehicle.counters["internal_errors"] = vehicle.counters.get("internal_errors", 0) + 1
+                if errors <= 3:
+                    log(f"sitl-mock vehicle: internal error at t={vehicle.t:.3f}: {exc!r}")
+                vehicle.t_us += STEP_US
+                vehicle.steps += 1
+                vehicle._diverged()
             n += 1
         out = vehicle.take_outbox()
         for buf in out:

@@ -110,3 +110,14 @@ def test_ephemeral_udpin_reports_its_port_and_answers_peers():
     finally:
         a.close()
         b.close()
+
+
+def test_scenario_airborne_start_is_pd0_in_ned_and_aud_noise_come_from_it():
+    r = run("vehicle", "--link", "udpin:127.0.0.1:0", "--scenario", "paper-bias", "--airborne",
+            "--speed", "20", "--duration", "1")
+    assert r.returncode == 0, r.stderr
+    ready, stopped = (json.loads(line) for line in r.stdout.splitlines())
+    # paper: p_d(0) = [0.75 sin 0, 0.75 cos 0, 1] (ENU) = (0.75, 0, -1) NED
+    assert ready["position"] == pytest.approx([0.75, 0.0, -1.0])
+    assert ready["airborne"] and ready["plant"] == "rigid-body"
+    assert stopped["position"] == pytest.approx([0.75, 0.0, -1.0], abs=1e-6)  # no AUD before 15 s

@@ -387,3 +387,17 @@ def test_ground_start_rejects_underground_and_airborne_start_is_armed():
     assert math.dist(v.true_state.position, (1, 2, -3)) < 1e-6
     v = px4(ground_z=None)  # no ground: the paper's plant, hovering
     assert v.armed and not v.on_ground
+
+
+def test_absurd_setpoints_are_refused_and_a_diverged_plant_is_reset_not_fatal():
+    v = px4(airborne=True, initial_position=(0, 0, -5))
+    g = Ground(v)
+    g.setpoint(POS_ONLY, pos=(1e30, 0, -5))
+    g.setpoint(VEL_ONLY, vel=(0, 1e9, 0))
+    assert v.counters["setpoints_rejected"] == 2 and v.external is None
+    # force the state to blow up: the vehicle survives, reset at home on the ground
+    v.plant._v[0] = math.inf
+    g.run(0.1)
+    assert v.counters["diverged"] == 1 and v.on_ground and not v.armed
+    assert all(math.isfinite(c) for c in v.true_state.position)
+    assert any("diverged" in m.text for m in g.inbox if m.get_type() == "STATUSTEXT")
