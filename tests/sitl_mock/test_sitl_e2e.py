@@ -269,7 +269,13 @@ def test_100k_random_and_mutated_datagrams_to_vehicle_and_attacker(sitl_vehicle,
             socks.append(s)
             blast(s, ("127.0.0.1", port), data, what=what)
         fuzz_wall = time.monotonic() - w0
-        time.sleep(1.0)  # the flight goes on
+
+        def arrived():
+            m = flight.last
+            return m is not None and math.dist((m.x, m.y, m.z), target) < 0.02
+
+        # the flight goes on; the paper's z loop is slow (pole -0.42/s): give it time to arrive
+        wait_until(arrived, timeout=30.0, what="the flight to reach its target")
         flight.stop.set()
         flight.join(10)
     finally:
@@ -290,7 +296,7 @@ def test_100k_random_and_mutated_datagrams_to_vehicle_and_attacker(sitl_vehicle,
     assert vc["datagrams"] >= 2 * n and ac["up_datagrams"] >= n
     # the valid flight went on: reached its target, stayed in OFFBOARD, heartbeats kept coming
     p = (flight.last.x, flight.last.y, flight.last.z)
-    assert math.dist(p, target) < 0.05, p
+    assert math.dist(p, target) < 0.02, p
     assert flight.modes == {6}
     assert max(flight.hb_gaps[1:]) < 1.5
 
