@@ -741,6 +741,8 @@ class Vehicle:
         self.takeoff_goal: Optional[Vec3] = None
         self._stopped_by_timeout = False
         self._enter_mode(self.mode, announce=False)
+        if self.face.behaviour(self.mode) == "external":
+            self.last_external_t = 0.0  # booted in OFFBOARD: setpoints due within COM_OF_LOSS_T
         self._sp_cache: Optional[Setpoint] = None
         self._noise_cache: tuple[int, Optional[State]] = (-1, None)
         self._boot_wall = time.time()

@@ -401,3 +401,15 @@ def test_absurd_setpoints_are_refused_and_a_diverged_plant_is_reset_not_fatal():
     assert v.counters["diverged"] == 1 and v.on_ground and not v.armed
     assert all(math.isfinite(c) for c in v.true_state.position)
     assert any("diverged" in m.text for m in g.inbox if m.get_type() == "STATUSTEXT")
+
+
+def test_px4_booted_in_offboard_waits_com_of_loss_t_for_setpoints():
+    v = px4(airborne=True, initial_mode="offboard", param_overrides={"COM_OF_LOSS_T": 2.0})
+    g = Ground(v)
+    g.run(1.5)
+    assert v.mode == "offboard"
+    g.setpoint(POS_ONLY, pos=(0, 0, -5))
+    g.run(1.9)
+    assert v.mode == "offboard"
+    g.run(0.2)
+    assert v.mode == "hold"
