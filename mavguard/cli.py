@@ -84,7 +84,8 @@ def _fmt(x: float, w: int = 8) -> str:
     return f"{x:.4f}".rjust(w)
 
 
-def _print_scenario(doc: dict, out=sys.stdout) -> None:
+def _print_scenario(doc: dict, out=None) -> None:
+    out = out or sys.stdout
     sc = doc["scenario"]
     g = doc["guard"]
     print(f"scenario {sc['name']}  plant {doc['plant']}  telemetry {doc['rate']:g} Hz  "

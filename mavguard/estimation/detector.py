@@ -127,7 +127,7 @@ class Detector:
     @property
     def armed(self) -> bool:
         """Past the warm-up: verdicts (and compensation) may start."""
-        return self.elapsed >= self.cfg.warmup
+        return self.elapsed >= self.cfg.warmup - 1e-9
 
     def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool) -> int:
         c = self.cfg
@@ -137,7 +137,7 @@ class Detector:
         self._xt += k * (np.asarray(x_tilde[:3], dtype=float) - self._xt)
         self.ep_f = float(np.linalg.norm(self._ep))
         self.xt_f = float(np.linalg.norm(self._xt))
-        if self.elapsed < c.warmup:
+        if not self.armed:
             return self.flag
         self.evidence = r > self.thresholds["r"]
         th = self.thresholds

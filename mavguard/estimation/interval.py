@@ -72,12 +72,15 @@ class IntervalObserver:
         self._w_prev = None
 
     def reset(self, y) -> None:
-        """Eq. 26 with C = I: bounds around the first measurement, widened by the noise."""
+        """Eq. 26 with C = I: bounds around the first measurement, widened by the noise.
+
+        ``y`` may be one measurement (6,) or a batch (N, 6) of independent flights
+        (the observer is linear, so a batch runs in one set of matrix products)."""
         y = np.asarray(y, dtype=float)
         self.upper = y + self.n_bar + self.init_margin
         self.lower = y - self.n_bar - self.init_margin
-        self.r = -np.inf
-        self.violation = np.zeros(6)
+        self.r = -np.inf if y.ndim == 1 else np.full(y.shape[0], -np.inf)
+        self.violation = np.zeros_like(y)
         self._w_prev = None
 
     def rebase(self, a) -> None:
@@ -85,7 +88,7 @@ class IntervalObserver:
         if self._w_prev is not None:
             self._w_prev = (self._w_prev[0], np.asarray(a, dtype=float))
 
-    def step(self, dt: float, y, a) -> float:
+    def step(self, dt: float, y, a):
         y = np.asarray(y, dtype=float)
         a = np.asarray(a, dtype=float)
         if self._w_prev is None:
@@ -94,15 +97,18 @@ class IntervalObserver:
             return self.r
         y0, a0 = self._w_prev
         phi, g0, g1 = self._disc(dt)
-        wu0 = np.concatenate([y0, a0, self.w_upper])
-        wl0 = np.concatenate([y0, a0, self.w_lower])
-        dw = np.concatenate([y - y0, a - a0, np.zeros(6)])
-        self.upper = phi @ self.upper + g0 @ wu0 + g1 @ dw
-        self.lower = phi @ self.lower + g0 @ wl0 + g1 @ dw
+        # x' = Psi x + [L, B, I] [y; a; w], w the bound's forcing, sampled with
+        # first-order hold on y and a (row vectors: works for one flight or a batch)
+        gy, ga, gw = g0[:, :6], g0[:, 6:9], g0[:, 9:]
+        hy, ha = g1[:, :6], g1[:, 6:9]
+        common = y0 @ gy.T + a0 @ ga.T + (y - y0) @ hy.T + (a - a0) @ ha.T
+        self.upper = self.upper @ phi.T + common + gw @ self.w_upper
+        self.lower = self.lower @ phi.T + common + gw @ self.w_lower
         # r(t) = max{ max(y - n - xu), max(xl - y - n) }     (Property 4)
         over = y - self.n_bar - self.upper
         under = self.lower - y - self.n_bar
         self.violation = np.maximum(over, under)
-        self.r = float(np.max(self.violation))
+        r = np.max(self.violation, axis=-1)
+        self.r = float(r) if np.ndim(r) == 0 else r
         self._w_prev = (y, a)
         return self.r

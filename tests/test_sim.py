@@ -1,0 +1,143 @@
+"""The in-process reproduction against the acceptance figures (mavguard sim).
+
+Every run is the full closed loop: plant at 500 Hz, guard at the telemetry rate,
+attacker between them.  Tracking figures are taken over the attack-only phase
+(from onset to the next event): in the paper's sequences an AUD joins the attack
+later, and the AUD's position-row component (D_p dd, outside span(B)) is a
+tracking error no input-channel controller removes; Tables 6 and 7, the paper's
+tracking figures, have no AUD.
+"""
+
+import functools
+import math
+
+import numpy as np
+import pytest
+
+from mavguard.config import GuardConfig
+from mavguard.estimation.detector import ATTACK, AUD, AUD_AND_ATTACK, SAFE
+from mavguard.paths import shipped
+from mavguard.sim import run_arm, run_scenario
+from mavguard.tables import column_scenario
+from sitl_mock.attacks import DisturbanceSchedule, DisturbanceWindow, NoAttack
+from sitl_mock.scenario import load_scenario
+
+from .estimation.helpers import GAINS
+
+PAPER = ["paper-bias", "paper-hybrid", "paper-aud-bias", "paper-aud-hybrid"]
+EXPECTED = {"paper-bias": [SAFE, ATTACK, AUD_AND_ATTACK], "paper-hybrid": [SAFE, ATTACK, AUD_AND_ATTACK],
+            "paper-aud-bias": [SAFE, AUD, AUD_AND_ATTACK], "paper-aud-hybrid": [SAFE, AUD, AUD_AND_ATTACK]}
+
+
+def guard(plant):
+    return GuardConfig.load(str(shipped("guard-point-mass.toml" if plant == "point-mass" else "guard.toml")))
+
+
+@functools.lru_cache(maxsize=None)
+def run(name, plant, rate=50.0, noise=False):
+    return run_scenario(load_scenario(name), guard(plant), GAINS, plant=plant, rate=rate, noise=noise, jobs=2)
+
+
+def sequence(flags):
+    out = []
+    for f in flags:
+        if not out or out[-1] != f["flag"]:
+            out.append(f["flag"])
+    return out
+
+
+def attack_phase(doc, arm):
+    return doc["metrics"][arm]["phases"][0]["mae_p"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant", ["point-mass", "rigid-body"])
+@pytest.mark.parametrize("name", PAPER)
+def test_paper_flag_sequences(name, plant):
+    doc = run(name, plant)
+    sc = load_scenario(name)
+    first_event = min([sc.attack.onset] + sc.disturbances.onsets())
+    for arm, m in doc["metrics"].items():
+        assert sequence(m["flags"]) == EXPECTED[name], (arm, m["flags"])
+        assert m["false_flags_before_onset"] == 0
+        assert all(f["t"] >= first_event for f in m["flags"] if f["flag"] != SAFE)
+        # no "attack" at the AUD onset: the attack flags start after the attack does
+        attack_flags = [f["t"] for f in m["flags"] if f["flag"] in (ATTACK, AUD_AND_ATTACK)]
+        assert min(attack_flags) >= sc.attack.onset
+        assert m["first_attack_flag"] - sc.attack.onset <= 0.5, (arm, m["first_attack_flag"])
+        assert m["diverged_at"] is None and m["u_c_max"] <= guard(plant).compensation.u_max + 1e-9
+
+
+def compensated_share(flags, start, end):
+    """Fraction of [start, end) spent flagged 'under attack, compensated'."""
+    total = 0.0
+    for f, nxt in zip(flags, flags[1:] + [{"t": end}]):
+        a, b = max(f["t"], start), min(nxt["t"], end)
+        if b > a and f.get("compensated"):
+            total += b - a
+    return total / (end - start)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant", ["point-mass", "rigid-body"])
+@pytest.mark.parametrize("name", ["paper-bias", "paper-hybrid"])
+def test_compensated_is_reported_while_compensation_runs(name, plant):
+    flags = run(name, plant)["metrics"]["ismsc"]["flags"]
+    assert compensated_share(flags, 6.0, 15.0) > 0.9
+
+
+LIMITS = {("point-mass", "paper-bias"): 0.002, ("point-mass", "paper-hybrid"): 0.03,
+          ("rigid-body", "paper-bias"): 0.05, ("rigid-body", "paper-hybrid"): 0.1}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant", ["point-mass", "rigid-body"])
+@pytest.mark.parametrize("name", ["paper-bias", "paper-hybrid"])
+def test_tracking_from_onset_at_50hz(name, plant):
+    doc = run(name, plant)
+    none, comp, ismsc = (attack_phase(doc, a) for a in ("none", "compensation", "ismsc"))
+    assert ismsc <= LIMITS[(plant, name)], ismsc
+    assert none >= 1.0
+    assert ismsc <= comp <= none
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant,table,limit", [("point-mass", 6, 0.002), ("point-mass", 7, 0.03),
+                                               ("rigid-body", 6, 0.05), ("rigid-body", 7, 0.1)])
+def test_table_column_one_whole_run(plant, table, limit):
+    doc = run_scenario(column_scenario(table, 0, plant), guard(plant), GAINS, plant=plant, jobs=2)
+    assert doc["metrics"]["ismsc"]["mae_p"] <= limit
+    assert doc["metrics"]["none"]["mae_p"] >= 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper-bias", "paper-hybrid"])
+def test_rigid_body_stays_stable_at_10hz(name):
+    doc = run(name, "rigid-body", rate=10.0)
+    for arm, m in doc["metrics"].items():
+        assert m["diverged_at"] is None
+        assert m["u_c_max"] <= guard("rigid-body").compensation.u_max + 1e-9
+    assert attack_phase(doc, "ismsc") < 0.1 * attack_phase(doc, "none")
+
+
+@pytest.mark.slow
+def test_with_noise_the_bias_attack_is_detected_and_cancelled():
+    doc = run("paper-bias", "rigid-body", noise=True)
+    assert doc["detection"]["delay"] <= 1.5
+    assert attack_phase(doc, "ismsc") <= 0.05
+    assert all(m["false_flags_before_onset"] == 0 for m in doc["metrics"].values())
+
+
+@pytest.mark.slow
+def test_ten_minutes_of_noisy_nominal_flight_with_bounded_auds_raise_no_attack_flag():
+    rng = np.random.default_rng(20)
+    sc = load_scenario("paper-bias")
+    sc.duration = 600.0
+    sc.attack = NoAttack()
+    starts = np.sort(rng.uniform(5.0, 590.0, 12))
+    sc.disturbances = DisturbanceSchedule([DisturbanceWindow(tuple(rng.uniform(-0.8, 0.8, 3)), s, s + rng.uniform(5, 40))
+                                           for s in starts])
+    from mavguard.sim import guard_for
+    g = guard_for(sc, guard("rigid-body"), True, None)
+    res = run_arm(sc, g, GAINS, "none", "rigid-body", noise=True)
+    assert not [f for f in res.flags if f["flag"] in (ATTACK, AUD_AND_ATTACK)], res.flags[:10]
