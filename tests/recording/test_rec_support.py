@@ -1,0 +1,120 @@
+"""Shared helpers for the recording tests: seeded pymavlink traffic, and checks of the helpers.
+
+Frames are made by pymavlink's own encoder (the reference): many message types,
+MAVLink 1 and 2, signed MAVLink 2, and a few frames of a msgid no dialect knows.
+"""
+
+from __future__ import annotations
+
+import random
+import struct
+
+from pymavlink.dialects.v20 import ardupilotmega as dialect
+
+from mavguard.protocol import frames
+from mavguard.protocol.crc import frame_crc
+
+KEY = bytes(range(32))
+#: 2023-11-14 22:13:20 UTC, in microseconds: a plausible tlog time
+T0_US = 1_700_000_000_000_000
+UNKNOWN_MSGID = 0xABCDE  # in no dialect
+
+_INT_RANGES = {
+    "int8_t": (-(1 << 7), (1 << 7) - 1),
+    "uint8_t": (0, (1 << 8) - 1),
+    "int16_t": (-(1 << 15), (1 << 15) - 1),
+    "uint16_t": (0, (1 << 16) - 1),
+    "int32_t": (-(1 << 31), (1 << 31) - 1),
+    "uint32_t": (0, (1 << 32) - 1),
+    "int64_t": (-(1 << 63), (1 << 63) - 1),
+    "uint64_t": (0, (1 << 64) - 1),
+}
+
+
+def _value(rng: random.Random, ftype: str):
+    if rng.random() < 0.3:  # zeros, so MAVLink 2 truncation happens
+        return 0.0 if ftype in ("float", "double") else 0
+    if ftype == "float":
+        return struct.unpack("<f", struct.pack("<f", rng.uniform(-1e4, 1e4)))[0]
+    if ftype == "double":
+        return rng.uniform(-1e9, 1e9)
+    lo, hi = _INT_RANGES[ftype]
+    return rng.randint(lo, hi)
+
+
+def random_message(rng: random.Random, cls=None):
+    """A pymavlink message of ``cls`` (random if None) with random, exactly representable fields."""
+    if cls is None:
+        cls = dialect.mavlink_map[rng.choice(sorted(dialect.mavlink_map))]
+    args = []
+    for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
+        n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
+        if ftype == "char":
+            args.append(bytes(rng.randint(33, 126) for _ in range(rng.randint(1, n or 1))))
+        elif n:
+            args.append([_value(rng, ftype) for _ in range(n)])
+        else:
+            args.append(_value(rng, ftype))
+    return cls(*args)
+
+
+def pack(msg, *, version: int = 2, sysid: int = 1, compid: int = 1, seq: int = 0,
+         key: bytes | None = None, link_id: int = 0, timestamp: int = 0) -> bytes:
+    """Serialise with pymavlink (signing when ``key`` is given)."""
+    mav = dialect.MAVLink(None, sysid, compid)
+    mav.seq = seq
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.link_id = link_id
+        mav.signing.timestamp = timestamp
+        mav.signing.sign_outgoing = True
+    return bytes(msg.pack(mav, force_mavlink1=(version == 1)))
+
+
+def unknown_frame(rng: random.Random, seq: int) -> bytes:
+    """A well-formed v2 frame of a msgid no dialect knows (its CRC cannot be checked)."""
+    payload = bytes(rng.randint(1, 255) for _ in range(rng.randint(1, 40)))
+    head = bytes((0xFD, len(payload), 0, 0, seq & 0xFF, 42, 1,
+                  UNKNOWN_MSGID & 0xFF, (UNKNOWN_MSGID >> 8) & 0xFF, UNKNOWN_MSGID >> 16))
+    crc = frame_crc(head[1:] + payload, 0)
+    return head + payload + struct.pack("<H", crc)
+
+
+def traffic(rng: random.Random, n: int, *, unknown: bool = True):
+    """``n`` items ``(kind, msg_or_None, frame_bytes)``; kind is v1, v2, signed or unknown.
+
+    ``msg`` is the pymavlink message after packing (its header is set), to
+    compare with what a decoder returns.
+    """
+    v1_classes = [c for i, c in sorted(dialect.mavlink_map.items()) if i < 256]
+    out = []
+    ts = 1000
+    for i in range(n):
+        r = rng.random()
+        if unknown and r < 0.05:
+            out.append(("unknown", None, unknown_frame(rng, i)))
+            continue
+        if r < 0.35:
+            msg = random_message(rng, rng.choice(v1_classes))
+            out.append(("v1", msg, pack(msg, version=1, seq=i & 0xFF, sysid=1, compid=1)))
+        elif r < 0.55:
+            ts += rng.randint(1, 1000)
+            msg = random_message(rng)
+            out.append(("signed", msg, pack(msg, seq=i & 0xFF, sysid=255, compid=190, key=KEY,
+                                            link_id=2, timestamp=ts)))
+        else:
+            msg = random_message(rng)
+            out.append(("v2", msg, pack(msg, seq=i & 0xFF, sysid=rng.choice((1, 255)), compid=1)))
+    return out
+
+
+def test_traffic_covers_versions_signing_and_many_types():
+    items = traffic(random.Random(1), 600)
+    kinds = {k for k, _, _ in items}
+    assert kinds == {"v1", "v2", "signed", "unknown"}
+    assert len({m.get_msgId() for _, m, _ in items if m is not None}) > 100
+    for kind, _, raw in items:
+        (frame,) = frames(raw)  # each item is exactly one frame for the protocol layer
+        assert frame.raw == raw
+        assert frame.version == (1 if kind == "v1" else 2)
+        assert frame.signed == (kind == "signed")
