@@ -45,8 +45,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 SAFE, ATTACK, AUD, AUD_AND_ATTACK = 0, 1, 2, 3
 FLAG_NAMES = {SAFE: "safe", ATTACK: "under attack", AUD: "under AUD",
               AUD_AND_ATTACK: "under AUD and attack"}
@@ -115,8 +113,8 @@ class Detector:
         self._track.reset()
         self.ep_f = 0.0
         self.xt_f = 0.0
-        self._ep = np.zeros(3)
-        self._xt = np.zeros(3)
+        self._ep = [0.0, 0.0, 0.0]
+        self._xt = [0.0, 0.0, 0.0]
         self.flag = SAFE
         self.compensated = False
         self.attack = False
@@ -133,15 +131,17 @@ class Detector:
         c = self.cfg
         self.elapsed += dt
         k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
-        self._ep += k * (np.asarray(e_p, dtype=float) - self._ep)
-        self._xt += k * (np.asarray(x_tilde[:3], dtype=float) - self._xt)
-        self.ep_f = float(np.linalg.norm(self._ep))
-        self.xt_f = float(np.linalg.norm(self._xt))
+        ep, xt = self._ep, self._xt
+        for i in range(3):  # first-order low-pass on the vectors, then the norms
+            ep[i] += k * (float(e_p[i]) - ep[i])
+            xt[i] += k * (float(x_tilde[i]) - xt[i])
+        self.ep_f = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
+        self.xt_f = math.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
         if not self.armed:
             return self.flag
-        self.evidence = r > self.thresholds["r"]
         th = self.thresholds
-        self.attack = self._attack.update(dt, r > th["r"])
+        self.evidence = r > th["r"]
+        self.attack = self._attack.update(dt, self.evidence)
         uio = self._uio.update(dt, self.xt_f > th["eps_x"])
         track = self._track.update(dt, self.ep_f > th["eps"])
         self.aud = uio or (track and not self.attack)

@@ -1,8 +1,8 @@
 """The estimation chain for one vehicle, stepped on the vehicle's clock.
 
-    engine = Engine(EngineConfig.from_gains(...))
-    out = engine.step(t, p, v, ref)        # each telemetry sample (LOCAL_POSITION_NED)
-    fwd = engine.forward(ref, t)           # each setpoint the GCS sends
+    engine = Engine(config)                 # config: EngineConfig (GuardConfig.engine_config)
+    out = engine.step(t, p, v, ref)         # each telemetry sample (LOCAL_POSITION_NED)
+    fwd = engine.forward(ref, t)            # each setpoint the GCS sends
 
 Per sample, with x = [p; v] and the trusted reference ``ref`` (what the GCS sent,
 as the vehicle interprets it):
@@ -10,41 +10,55 @@ as the vehicle interprets it):
 1. the acceleration the vehicle should be achieving with what the guard forwarded,
    a = Lag(u(x, forwarded)), and with what the GCS sent, a_0 = Lag(u(x, ref)) (Eq. 5,
    Eq. 12; Lag is the identity unless a response lag is configured);
-2. the UIO (Theorem 1), the interval observer (Theorem 2) and the RAO (Theorem 3)
-   advance over the measured step;
+2. the UIO (Theorem 1), the interval observer (Theorem 2) and the attack estimator
+   (the RAO of Theorem 3, or the lag-aware filter) advance over the measured step;
 3. the detector (Eq. 28, repaired) gives the flag;
-4. once an attack is flagged, compensation engages: u_c = -F_hat ("estimate") or
-   the ISMSC of Eq. 39 ("ismsc"); it disengages when the attack evidence clears.
+4. once there is attack evidence, compensation engages: u_c = -F_hat ("estimate") or
+   the ISMSC of Eq. 39 ("ismsc"); it disengages when the evidence clears.
 
-The correction reaches the vehicle through ``forward``: as acceleration
-feed-forward (``delivery = "accel"``: a_sp += u_c, position and velocity as the GCS
-sent them, an absent velocity sent as 0, which is what PX4 and ArduPilot assume
-when it is absent) or as the equivalent position offset (``delivery = "offset"``:
-p_sp += u_c / kp, for autopilots that ignore acceleration feed-forward).
+**One linear system.**  The observers, the response lags and the lag-aware filter's
+prediction are all linear in the measured state y and the two commands u_fwd, u_0,
+so the engine stacks their continuous-time models (uio.py, interval.py, rao.py,
+model.lag_model, lagaware.axis_model) into one system X' = M X + N [y; u_fwd; u_0; 1]
+and samples it exactly for each measured step (first-order hold on the inputs; the
+lags feed the observers inside the system, so their outputs are not interpolated).
+A step is then two matrix products plus a little scalar logic: ~30 us, small enough
+to run on the daemon's forwarding thread and to replay long logs quickly.  The
+standalone observer classes (uio.py, interval.py, rao.py) are the readable
+reference implementations; the tests check the engine against them.
 
-Irregular steps are normal (telemetry jitters and drops samples).  A step that
-goes backwards or is longer than ``max_gap`` restarts the chain: a reboot
-(time_boot_ms went back) or a telemetry outage the observers cannot bridge.
+The correction reaches the vehicle through ``forward``: as acceleration feed-forward
+(``delivery = "accel"``: a_sp += u_c, position and velocity as the GCS sent them, an
+absent velocity sent as 0, which is what PX4 and ArduPilot assume when it is absent)
+or as the equivalent position offset (``delivery = "offset"``: p_sp += u_c / kp, for
+autopilots that ignore acceleration feed-forward).  ``forward`` does not change the
+engine's state, so the chain depends only on the sequence of ``step`` calls: a
+replay that makes the same calls reaches the same flags and estimates.
+
+Irregular steps are normal (telemetry jitters and drops samples).  A step that goes
+backwards or is longer than ``max_gap`` restarts the chain: a reboot (time_boot_ms
+went back) or a telemetry outage the observers cannot bridge.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
 
-from .detector import ATTACK, AUD_AND_ATTACK, Detector, DetectorConfig
+from .detector import Detector, DetectorConfig
 from .interval import IntervalObserver
-from .ismsc import ISMSC
-from .lagaware import LagAwareDesign, LagAwareEstimator, attitude_accel
-from .linalg import as_vector
-from .model import Envelope, LagFilter, Reference, VehicleModel
+from .lagaware import AxisModel, LagAwareDesign, attitude_accel
+from .linalg import expm
+from .model import B, Envelope, Reference, VehicleModel, lag_model
 from .rao import RAO
 from .uio import UIO
 
 COMPENSATION = ("none", "estimate", "ismsc")
 DELIVERY = ("accel", "offset")
+ESTIMATORS = ("rao", "lagaware")
 
 
 @dataclass
@@ -56,12 +70,12 @@ class EngineConfig:
     estimator: str = "rao"  # "rao" (Theorem 3) or "lagaware" (lagaware.py)
     lagaware: LagAwareDesign = field(default_factory=LagAwareDesign)
     attack_omega: float = 0.0  # known harmonic attack frequency for the lag-aware filter
-    latency: float = 0.0  # guard -> vehicle setpoint latency to predict across [s]
-    predict: str = "full"  # extrapolate the lag-aware estimate across the hold: full | harmonic | none
     delivery: str = "accel"
     rho: float = 2.0  # ISMSC modulation gain [m/s^2]
     phi: float = 0.2  # ISMSC boundary layer [m/s]
     u_max: float = 40.0  # limit on |u_c| [m/s^2]
+    latency: float = 0.0  # guard -> vehicle setpoint latency to predict across [s]
+    predict: str = "full"  # extrapolate the lag-aware estimate across the hold: full | harmonic | none
     sigma_p: float = 0.0  # telemetry noise, position [m] (1 sigma)
     sigma_v: float = 0.0  # telemetry noise, velocity [m/s]
     noise_k: float = 4.0  # noise bound = noise_k * sigma in the interval observer
@@ -78,12 +92,16 @@ class EngineConfig:
             raise ValueError(f"compensation must be one of {COMPENSATION}, got {self.compensation!r}")
         if self.delivery not in DELIVERY:
             raise ValueError(f"delivery must be one of {DELIVERY}, got {self.delivery!r}")
-        self.accel_allowance = as_vector(self.accel_allowance, 3, "accel_allowance")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.predict not in ("full", "harmonic", "none"):
+            raise ValueError(f"predict must be full, harmonic or none, got {self.predict!r}")
+        self.accel_allowance = np.asarray(self.accel_allowance, dtype=float).reshape(3)
         if self.engage_threshold is None:
             Dv = np.abs(self.model.D[3:])
             bound = Dv @ np.maximum(np.abs(self.model.dd_lower), np.abs(self.model.dd_upper))
             self.engage_threshold = 3.0 * (bound + self.accel_allowance) + 0.5
-        self.engage_threshold = as_vector(self.engage_threshold, 3, "engage_threshold")
+        self.engage_threshold = np.asarray(self.engage_threshold, dtype=float).reshape(3)
 
 
 @dataclass
@@ -105,39 +123,141 @@ class Output:
     restarted: bool = False
 
 
+class _System:
+    """The stacked linear models, sampled exactly per step length (cached)."""
+
+    def __init__(self):
+        self.blocks: dict[str, slice] = {}
+        self._M: list = []
+        self._N: list = []
+        self.n = 0
+        self.M = self.N = None
+        self._cache: dict[int, tuple] = {}
+
+    def add(self, name: str, size: int) -> slice:
+        s = slice(self.n, self.n + size)
+        self.blocks[name] = s
+        self.n += size
+        return s
+
+    def build(self, M: np.ndarray, N: np.ndarray) -> None:
+        self.M, self.N = M, N
+
+    def discrete(self, dt: float):
+        key = int(round(dt * 1e6))
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        h = key * 1e-6
+        n, m = self.N.shape
+        z = np.zeros((n + 2 * m, n + 2 * m))
+        z[:n, :n] = self.M * h
+        z[:n, n:n + m] = self.N * h
+        z[n:n + m, n + m:] = np.eye(m)
+        e = expm(z)
+        phi, g0, g1 = e[:n, :n].copy(), e[:n, n:n + m].copy(), e[:n, n + m:].copy()
+        # x1 = phi x0 + g0 w0 + g1 (w1 - w0) = phi x0 + (g0 - g1) w0 + g1 w1
+        out = (phi, g0 - g1, g1)
+        if len(self._cache) > 64:
+            self._cache.clear()
+        self._cache[key] = out
+        return out
+
+
 class Engine:
     def __init__(self, config: EngineConfig):
         self.cfg = config
-        self.model = config.model
+        self.model = m = config.model
         g = config.gains
+        # The reference implementations of the observers: they validate the gains
+        # (Eq. 19, 21, Theorem 2, Theorem 3) and hold the models stacked below.
         self.uio = UIO(**{k: g["uio"][k] for k in ("R", "H", "L")})
         n_bar = config.noise_k * np.concatenate([np.full(3, config.sigma_p), np.full(3, config.sigma_v)])
         # The guard evaluates Eq. 5 on noisy telemetry; the vehicle on its own state:
         # the expectation is off by up to kp n_p + kv n_v.
-        m_bar = config.accel_allowance + self.model.kp * n_bar[:3] + self.model.kv * n_bar[3:]
-        self.interval = IntervalObserver(g["interval"]["Psi"], self.model.D, self.model.dd_lower,
-                                         self.model.dd_upper, noise_bound=n_bar, accel_bound=m_bar)
-        self.rao = RAO(**{k: g["rao"][k] for k in ("L", "H1", "H2", "Gamma")})
-        self.lagaware = None
+        m_bar = config.accel_allowance + m.kp * n_bar[:3] + m.kv * n_bar[3:]
+        self.interval = IntervalObserver(g["interval"]["Psi"], m.D, m.dd_lower, m.dd_upper,
+                                         noise_bound=n_bar, accel_bound=m_bar)
+        self.n_bar = n_bar
+        self.rao = RAO(**{k: g["rao"][k] for k in ("L", "H1", "H2", "Gamma")}) if config.estimator == "rao" else None
+        self.kf = None
         if config.estimator == "lagaware":
-            self.lagaware = LagAwareEstimator(self.model.lag.wn, self.model.lag.zeta,
-                                              config.attack_omega, config.lagaware)
-        self.ismsc = ISMSC(config.rho, config.phi, config.u_max,
-                           switching=config.compensation == "ismsc")
+            self.kf = [AxisModel(m.lag.wn[i], m.lag.zeta[i], config.attack_omega, config.lagaware) for i in range(3)]
         self.detector = Detector(config.detector, config.sigma_p, config.rate)
-        self.lag_fwd = LagFilter(self.model.lag)
-        self.lag_ref = LagFilter(self.model.lag)
+        self._build()
         self.t: Optional[float] = None
         self.u_c = np.zeros(3)
+        self.F_hat = np.zeros(3)
         self.last: Optional[Output] = None
         self.restarts = 0
-        self._v_prev = np.zeros(3)
-        self._a0_prev = np.zeros(3)
+        self.compensating = False
+        self.sigma = np.zeros(3)
+        self._switch = config.compensation == "ismsc" and config.rho > 0
+        self._xy: dict = {}
+
+    # -- the stacked system ---------------------------------------------------------
+    def _build(self) -> None:
+        m = self.model
+        sysm = _System()
+        s_uio = sysm.add("uio", 6)
+        s_up = sysm.add("upper", 6)
+        s_lo = sysm.add("lower", 6)
+        lagged, Ml, Nl, Cl, Dl = lag_model(m.lag)
+        nl = Ml.shape[0]
+        s_lf = sysm.add("lag_fwd", nl)
+        s_lr = sysm.add("lag_ref", nl)
+        s_rao = sysm.add("rao", 9) if self.rao is not None else None
+        s_kf = [sysm.add(f"kf{i}", ax.n) for i, ax in enumerate(self.kf)] if self.kf else []
+        n = sysm.n
+        ni = 13  # inputs: y (6), u_fwd (3), u_0 (3), 1
+        M = np.zeros((n, n))
+        N = np.zeros((n, ni))
+        Y, UF, U0, ONE = slice(0, 6), slice(6, 9), slice(9, 12), slice(12, 13)
+        # response lags (model.lag_model): l' = Ml l + Nl u;  a = Cl l + Dl u
+        self._lagged, self._Cl, self._Dl = lagged, Cl, Dl
+        M[s_lf, s_lf] = Ml
+        N[s_lf, UF] = Nl
+        M[s_lr, s_lr] = Ml
+        N[s_lr, U0] = Nl
+
+        def feed_a(rows: slice, Ba: np.ndarray) -> None:
+            """Rows driven by Ba a, with a the forwarded command through the lag."""
+            M[rows, s_lf] += Ba @ Cl
+            N[rows, UF] += Ba @ Dl
+
+        # UIO (Theorem 1): z' = (RA - L) z + ((RA - L) H + L) y
+        M[s_uio, s_uio] = self.uio.M
+        N[s_uio, Y] = self.uio.M @ self.uio.H + self.uio.L
+        # interval observer (Theorem 2): x' = Psi x + L y + B a + w
+        iv = self.interval
+        for s, w in ((s_up, iv.w_upper), (s_lo, iv.w_lower)):
+            M[s, s] = iv.Psi
+            N[s, Y] = iv.L
+            N[s, ONE] = w[:, None]
+            feed_a(s, B)
+        # RAO (Theorem 3): xi' = M xi + [[B], [0]] a + [[L'], [Gamma H2]] y
+        if self.rao is not None:
+            r = self.rao
+            M[s_rao, s_rao] = r.M
+            N[s_rao, Y] = np.vstack([r.L + B @ r.GH1, r.GH2])
+            feed_a(s_rao, np.vstack([B, np.zeros((3, 3))]))
+        # lag-aware filter, prediction part: s' = M_k s + N_k a_i
+        for i, (s, ax) in enumerate(zip(s_kf, self.kf or [])):
+            M[s, s] = ax.M
+            e = np.zeros((1, 3))
+            e[0, i] = 1.0
+            feed_a(s, ax.Nvec[:, None] @ e)
+        sysm.build(M, N)
+        self.sys = sysm
+        self.s_uio, self.s_up, self.s_lo, self.s_lf, self.s_lr = s_uio, s_up, s_lo, s_lf, s_lr
+        self.s_rao, self.s_kf = s_rao, s_kf
+        self.X = np.zeros(n)
+        self._w = None  # the inputs at the start of the current step (after the last correction)
 
     # -- the correction as the vehicle receives it -------------------------------
     def forward(self, ref: Reference, t: Optional[float] = None) -> Reference:
         """The setpoint to send in place of ``ref`` (unchanged when not compensating)."""
-        if not self.ismsc.active or not np.any(self.u_c):
+        if not self.compensating or not self.u_c.any():
             return ref
         u = self.u_c
         if self.cfg.delivery == "accel":
@@ -150,109 +270,228 @@ class Engine:
             return ref.shifted(da=u)  # no position to offset: nothing better to do
         return ref.shifted(dp=u / self.model.kp)
 
-    @property
-    def F_hat(self) -> np.ndarray:
-        return self.lagaware.F_hat if self.lagaware is not None else self.rao.F_hat
-
-    def _expected(self, x, fwd: Reference) -> np.ndarray:
+    def _expected(self, x, ref: Reference) -> np.ndarray:
         """Eq. 5 for the forwarded setpoint, less what the envelope will clip off.
 
         The vehicle executes sat(u_fwd + F_a); with the current estimate the clipped
         excess is s = (u_fwd + F_hat) - sat(u_fwd + F_hat), and the estimators are fed
         u_fwd - s so that their model saturates where the vehicle does.
         """
-        u = self.model.control(x, fwd)
+        u = self.model.control(x, self.forward(ref))
         env = self.cfg.envelope
         if env is None:
             return u
         net = u + self.F_hat
-        return u - (net - env.clip(net))
+        clipped = env.clip(net)
+        return u if clipped is net else u - (net - clipped)
 
     # -- one telemetry sample ----------------------------------------------------
     def restart(self) -> None:
         self.t = None
         self.u_c = np.zeros(3)
-        self.ismsc.disengage()
+        self.F_hat = np.zeros(3)
+        self.compensating = False
+        self.sigma = np.zeros(3)
         self.detector.reset()
         self.restarts += 1
+
+    def _initial_state(self, x, u_fwd, u_0) -> None:
+        X = self.X
+        X[:] = 0.0
+        X[self.s_uio] = self.uio.R @ x
+        X[self.s_up] = x + self.n_bar + self.interval.init_margin  # Eq. 26, C = I
+        X[self.s_lo] = x - self.n_bar - self.interval.init_margin
+        lf, lr = X[self.s_lf], X[self.s_lr]
+        for j, i in enumerate(self._lagged):
+            lf[2 * j] = u_fwd[i]
+            lr[2 * j] = u_0[i]
+        X[self.s_lf], X[self.s_lr] = lf, lr
+        if self.s_rao is not None:
+            X[self.s_rao.start:self.s_rao.start + 6] = x
+        for i, (s, ax) in enumerate(zip(self.s_kf, self.kf or [])):
+            st = np.zeros(ax.n)
+            st[ax.idx["p"]] = x[i]
+            st[ax.idx["v"]] = x[3 + i]
+            X[s] = st
 
     def step(self, t: float, p, v, ref: Reference, attitude=None) -> Output:
         """One telemetry sample.  ``attitude``: optional (roll, pitch, yaw, p, q, r) at t
         (ATTITUDE, extrapolated to t), which the lag-aware estimator uses."""
-        x = np.concatenate([as_vector(p, 3, "p"), as_vector(v, 3, "v")])
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
+        if not math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5]):
+            raise ValueError("telemetry state is not finite")
         restarted = False
         if self.t is not None and (t <= self.t or t - self.t > self.cfg.max_gap):
             if t == self.t and self.last is not None:
                 return self.last  # a duplicate sample
             self.restart()
             restarted = True
-        u_fwd = self._expected(x, self.forward(ref, t))
+        u_fwd = self._expected(x, ref)
         u_0 = self.model.control(x, ref)
+        w = np.concatenate([x, u_fwd, u_0, (1.0,)])
+        X = self.X
         if self.t is None:
-            self.uio.reset(x)
-            self.interval.reset(x)
-            self.rao.reset(x)
-            if self.lagaware is not None:
-                self.lagaware.reset(x)
-            self.lag_fwd.reset(u_fwd)
-            self.lag_ref.reset(u_0)
-            self.t = t
+            self._initial_state(x, u_fwd, u_0)
             dt = 0.0
-            a, a0 = u_fwd, u_0
-            self.interval.step(0.0, x, a)  # initial bounds (Eq. 26)
-            self.rao.step(0.0, x, a)
         else:
             dt = t - self.t
-            self.t = t
-            a = self.lag_fwd.step(dt, u_fwd)
-            a0 = self.lag_ref.step(dt, u_0)
-            self.uio.step(dt, x)
-            self.interval.step(dt, x, a)
-            self.rao.step(dt, x, a)
-            if self.lagaware is not None:
-                lag_meas = None
-                if attitude is not None and self.model.lag.active:
-                    att = np.asarray(attitude, dtype=float)
-                    a_exp, a_rate = a.copy(), self.lag_fwd.rate.copy()
-
-                    def lag_meas(az):
-                        acc, acc_rate = attitude_accel(att[:3], att[3:6], az)
-                        return np.stack([acc - a_exp, acc_rate - a_rate], axis=1)
-                self.lagaware.step(dt, x, a, lag_meas)
-        e_p = x[:3] - ref.p() if ref.position is not None else np.zeros(3)
-        compensating = self.ismsc.active
-        flag = self.detector.update(dt, e_p, self.uio.x_tilde, self.interval.r, compensating)
-        attack = flag in (ATTACK, AUD_AND_ATTACK)
-        if self.cfg.compensation != "none":
-            # Compensation engages on the first sample of attack evidence, before the
-            # flag's persistence confirms it: F_hat is ~0 without an attack, so an early
-            # start costs nothing, and every sample of delay lets the attack push the
-            # vehicle.  The sliding surface starts at the previous (clean) sample, so
-            # sigma holds the whole impulse the attack gave since then (Eq. 38, t0 = t_k-1).
-            big = bool(np.any(np.abs(self.F_hat) > self.cfg.engage_threshold))
-            evidence = self.detector.evidence or attack or big
-            if evidence and not self.ismsc.active and self.detector.armed:
-                self.ismsc.engage(self._v_prev, self._a0_prev)
-            elif not evidence and self.ismsc.active and not self.detector.attack:
-                self.ismsc.disengage()
-        F_hat = self.F_hat
-        if self.lagaware is not None:
-            # hold until the next sample: aim at the middle of it, plus the link latency
-            tau = 0.5 * dt + self.cfg.latency if self.cfg.predict != "none" else 0.0
-            F_hat = self.lagaware.predict(tau, ramp=self.cfg.predict == "full")
-        self.u_c = self.ismsc.step(dt, x[3:], a0, F_hat) if self.ismsc.active else np.zeros(3)
-        # The forwarded setpoint changes now: the expected acceleration jumps with it.
-        u_next = self._expected(x, self.forward(ref, t))
-        self.lag_fwd.rebase(u_next)
-        if not self.model.lag.active:
-            self.interval.rebase(u_next)
-            self.rao.rebase(u_next)
-            if self.lagaware is not None:
-                self.lagaware.rebase(u_next)
-        self._v_prev, self._a0_prev = x[3:].copy(), np.asarray(a0, dtype=float).copy()
-        out = Output(t, flag, self.detector.compensated, self.ismsc.active, self.F_hat.copy(),
-                     self.u_c.copy(), e_p, self.uio.x_tilde.copy(), self.interval.r,
-                     self.interval.upper.copy(), self.interval.lower.copy(), self.ismsc.sigma.copy(),
-                     restarted)
+            phi, g0, g1 = self.sys.discrete(dt)
+            X = self.X = phi @ X + g0 @ self._w + g1 @ w
+        self.t = t
+        # the forwarded command through the lag, now, and its rate
+        lf = X[self.s_lf]
+        a = self._Cl @ lf + self._Dl @ u_fwd
+        a_rate = np.zeros(3)
+        a0 = self._Cl @ X[self.s_lr] + self._Dl @ u_0
+        for j, i in enumerate(self._lagged):
+            a_rate[i] = lf[2 * j + 1]
+        # estimates
+        if self.rao is not None:
+            xr = X[self.s_rao]
+            F_hat = self.rao.GH1 @ (x - xr[:6]) + xr[6:]  # F_hat = Gamma H1 z_y + F_I (29)
+        else:
+            F_hat = self._kf_update(dt, x, a, a_rate, attitude)
+        self.F_hat = F_hat
+        x_tilde = self.uio.R @ x - X[self.s_uio]  # x - x_hat, x_hat = z + H x (18)
+        upper, lower = X[self.s_up], X[self.s_lo]
+        # r = max{max(y - n - xu), max(xl - y - n)}   (Property 4)
+        r = float((np.maximum(x - upper, lower - x) - self.n_bar).max())
+        e_p = x[:3] - ref.position if ref.position is not None else np.zeros(3)
+        flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
+        self._compensate(dt, x, a0, F_hat)
+        # the forwarded setpoint changes now: the next step starts from the new command
+        u_next = self._expected(x, ref) if self.compensating or self._was_comp else u_fwd
+        self._was_comp = self.compensating
+        w[6:9] = u_next
+        self._w = w
+        out = Output(t, flag, self.detector.compensated, self.compensating, F_hat, self.u_c,
+                     e_p, x_tilde, r, upper, lower, self.sigma, restarted)
         self.last = out
         return out
+
+    _was_comp = False
+
+    def _kf_update(self, dt, x, a, a_rate, attitude) -> np.ndarray:
+        """Measurement update of the lag-aware filter (steady-state gain for this step
+        length), the vertical axis first: the attitude gives the horizontal
+        acceleration only once the thrust, i.e. the vertical acceleration, is known."""
+        X = self.X
+        kx, ky, kz = self.kf
+        sz = self.s_kf[2]
+        if dt > 0:
+            K, C = kz.steady_gain(dt, 2)
+            st = X[sz]
+            X[sz] = st + K @ (np.array((x[2], x[5])) - C @ st)
+        st = X[sz]
+        Fz = st[kz.idx["F"]] + (st[kz.idx["h"]] if "h" in kz.idx else 0.0)
+        if dt > 0:
+            z = [x[0], x[3], x[1], x[4]]
+            rows = 2
+            if attitude is not None and kx.lagged and ky.lagged:
+                acc, acc_rate = attitude_accel(attitude[:3], attitude[3:6], a[2] + Fz)
+                g, gd = acc - a, acc_rate - a_rate
+                z = [x[0], x[3], g[0], gd[0], x[1], x[4], g[1], gd[1]]
+                rows = 4
+            K, C = self._xy_gain(dt, rows)
+            sxy = slice(self.s_kf[0].start, self.s_kf[1].stop)
+            st = X[sxy]
+            X[sxy] = st + K @ (np.array(z) - C @ st)
+        F = np.empty(3)
+        for i in (0, 1):
+            st, k = X[self.s_kf[i]], self.kf[i].idx
+            F[i] = st[k["F"]] + (st[k["h"]] if "h" in k else 0.0)
+        F[2] = Fz
+        return F
+
+    def _xy_gain(self, dt: float, rows: int):
+        """The x and y gains stacked block-diagonally (one product for both axes)."""
+        key = (int(round(dt * 1e6)), rows)
+        hit = self._xy.get(key)
+        if hit is None:
+            kx, ky = self.kf[0], self.kf[1]
+            rx = rows if kx.lagged else 2
+            ry = rows if ky.lagged else 2
+            (Kx, Cx), (Ky, Cy) = kx.steady_gain(dt, rx), ky.steady_gain(dt, ry)
+            K = np.zeros((kx.n + ky.n, rx + ry))
+            C = np.zeros((rx + ry, kx.n + ky.n))
+            K[:kx.n, :rx], K[kx.n:, rx:] = Kx, Ky
+            C[:rx, :kx.n], C[rx:, kx.n:] = Cx, Cy
+            hit = (K, C)
+            if len(self._xy) > 64:
+                self._xy.clear()
+            self._xy[key] = hit
+        return hit
+
+    def _predicted_attack(self, dt: float) -> np.ndarray:
+        """F_hat held until the next sample: aim at the middle of it, plus the latency."""
+        if self.kf is None or self.cfg.predict == "none":
+            return self.F_hat
+        tau = 0.5 * dt + self.cfg.latency
+        ramp = self.cfg.predict == "full"
+        out = np.empty(3)
+        for i, (ax, s) in enumerate(zip(self.kf, self.s_kf)):
+            st, k = self.X[s], ax.idx
+            f = st[k["F"]] + (st[k["Fd"]] * tau if ramp else 0.0)
+            if "h" in k:
+                wn = ax.omega
+                f += st[k["h"]] * math.cos(wn * tau) + st[k["hd"]] / wn * math.sin(wn * tau)
+            out[i] = f
+        return out
+
+    def _compensate(self, dt: float, x, a0, F_hat) -> None:
+        """Engagement and the integral sliding mode controller (Pan et al., Eq. 37-39).
+
+        Error system (37), e = x - x_d, A_bar = [[0, I], [Kp, Kv]]:
+            e' = A_bar e + B (F_a + u_c) + D dd
+        Sliding variable (38), W = (B'B)^-1 B' = [0, I]:
+            sigma = W e(t) - W e(t0) - W int_t0^t A_bar e
+        W e - W int A_bar e = e_v - int (Kp e_p + Kv e_v) = v - v_d - int (u_0 - a_d), so
+            sigma = (v - v(t0)) - int_t0^t u_0
+        whenever the reference is consistent (a_d = v_d'); this form needs only the
+        measured velocity and the guard's u_0, and stays right for position-only or
+        position+velocity setpoints (the paper's form would count the missing
+        feed-forward as an attack).  sigma' = F_a + u_c + W D dd.
+        Control (39) with a boundary layer phi against chattering:
+            u_c = -rho (W B)^-1 sigma / max(|sigma|, phi) - F_hat
+        Inside the layer the switching term is the linear feedback -(rho/phi) sigma
+        (config.sliding_bandwidth chooses rho/phi).  ``estimate`` drops the switching
+        term (u_c = -F_hat); |u_c| is limited to u_max.
+        """
+        cfg, det = self.cfg, self.detector
+        if cfg.compensation == "none":
+            return
+        # Compensation engages on the first sample of attack evidence, before the
+        # flag's persistence confirms it: F_hat is ~0 without an attack, so an early
+        # start costs nothing, and every sample of delay lets the attack push the
+        # vehicle.  The sliding surface starts at the previous (clean) sample, so
+        # sigma holds the whole impulse the attack gave since then (Eq. 38, t0 = t_k-1).
+        th = cfg.engage_threshold
+        big = abs(F_hat[0]) > th[0] or abs(F_hat[1]) > th[1] or abs(F_hat[2]) > th[2]
+        evidence = det.evidence or det.attack or big
+        v = x[3:]
+        if evidence and not self.compensating and det.armed:
+            self.compensating = True
+            self._v0 = self._v_prev if self._v_prev is not None else v
+            self._int = np.zeros(3)
+            self._a_prev = self._a0_prev if self._a0_prev is not None else a0
+        elif not evidence and self.compensating and not det.attack:
+            self.compensating = False
+            self.u_c = np.zeros(3)
+            self.sigma = np.zeros(3)
+        if self.compensating:
+            # sigma = (v - v(t0)) - int u_0, trapezoid over the measured step   (38)
+            self._int = self._int + 0.5 * dt * (self._a_prev + a0)
+            self._a_prev = a0
+            self.sigma = (v - self._v0) - self._int
+            u = -self._predicted_attack(dt)
+            if self._switch:
+                # -rho (WB)^-1 sigma / max(|sigma|, phi)   (39), WB = I
+                u = u - cfg.rho * self.sigma / max(float(np.linalg.norm(self.sigma)), cfg.phi)
+            nrm = float(np.linalg.norm(u))
+            if nrm > cfg.u_max:
+                u = u * (cfg.u_max / nrm)
+            self.u_c = u
+        self._v_prev, self._a0_prev = v, a0
+
+    _v_prev = None
+    _a0_prev = None

@@ -22,22 +22,25 @@ This estimator models, per axis i (decoupled, NED):
     h'' = -omega^2 h            optional: a harmonic attack of known frequency
 
 measured y = [p, v] (and, from ATTITUDE, [g, g']).  It is a discrete-time Kalman
-filter of this model, predicted exactly over each measured step (first-order hold
-on a_nom, Van Loan for the process noise) and updated with the sample: a
-continuous-time observer fed with interpolated samples cannot follow a lag that
-is faster than the telemetry (15 rad/s against 10 Hz).  ``F_hat`` is the attack at the command level, not
-lagged, so -F_hat cancels it where it enters: in the setpoint.  ``predict(tau)``
-extrapolates it along its ramp, to the middle of the next hold interval plus the
-link latency.
+filter of this model: the engine predicts it exactly over each measured step
+(first-order hold on a_nom, inside the engine's stacked system) and updates it
+with the sample through the steady-state gain for that step length (Van Loan for
+the process noise, a doubling Riccati solve, cached): a continuous-time observer
+fed with interpolated samples cannot follow a lag that is faster than the
+telemetry (15 rad/s against 10 Hz).  F_hat is the attack at the command level, not lagged,
+so -F_hat cancels it where it enters: in the setpoint.  The engine extrapolates it
+along its ramp (and the harmonic along its known frequency) to the middle of the
+next hold interval plus the link latency.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .linalg import Discretizer, as_vector, expm
+from .linalg import expm
 
 
 def axis_model(wn: float, zeta: float, omega: float = 0.0, attitude: bool = False):
@@ -99,8 +102,9 @@ class LagAwareDesign:
     q_pos: float = 1.0e-6  # position model error [m^2/s]
 
 
-class _Axis:
-    """A discrete-time Kalman filter of one axis, sampled exactly at each measured step."""
+class AxisModel:
+    """One axis of the lag-aware filter: its model, noise intensities and steady-state
+    Kalman gains per step length (the engine stacks the model and applies the gain)."""
 
     def __init__(self, wn: float, zeta: float, omega: float, d: LagAwareDesign):
         M, N, C4, names = axis_model(wn, zeta, omega, attitude=wn > 0)
@@ -122,11 +126,9 @@ class _Axis:
             Q[k["hd"], k["hd"]] = d.q_harmonic
         self.R = np.diag(np.square([d.sigma_p, d.sigma_v, d.sigma_g, d.sigma_gd][:C4.shape[0]]))
         self.M, self.Qc = M, Q
-        self._disc = Discretizer(M, N)
+        self.Nvec = N[:, 0].copy()
+        self._gains: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._qd: dict[int, np.ndarray] = {}
-        self.s = np.zeros(n)
-        self.P = np.eye(n)
-        self.u = None
 
     def _Qd(self, dt: float) -> np.ndarray:
         """Van Loan: expm([[-M, Qc], [0, M']] dt) = [[., F12], [0, F22]], Qd = F22' F12."""
@@ -146,107 +148,47 @@ class _Axis:
             self._qd[key] = q
         return q
 
-    def reset(self, p: float, v: float, P0: np.ndarray) -> None:
-        self.s[:] = 0.0
-        self.s[self.idx["p"]] = p
-        self.s[self.idx["v"]] = v
-        self.P = P0.copy()
-        self.u = None
-
-    def step(self, dt: float, z: np.ndarray, u: float) -> None:
-        if self.u is None or dt <= 0:
-            self.u = u
-            return
-        phi, g0, g1 = self._disc(dt)
-        # predict (first-order hold on the known input)
-        self.s = phi @ self.s + g0[:, 0] * self.u + g1[:, 0] * (u - self.u)
-        self.P = phi @ self.P @ phi.T + self._Qd(dt)
-        self.u = u
-        # update with the rows measured this sample
-        m = z.size
-        C = self.C[:m]
-        R = self.R[:m, :m]
-        S = C @ self.P @ C.T + R
-        K = np.linalg.solve(S, C @ self.P).T
-        self.s = self.s + K @ (z - C @ self.s)
-        IKC = np.eye(self.n) - K @ C
-        self.P = IKC @ self.P @ IKC.T + K @ R @ K.T  # Joseph form: stays symmetric PSD
+    def steady_gain(self, dt: float, rows: int) -> tuple[np.ndarray, np.ndarray]:
+        """The steady-state Kalman gain for samples every ``dt`` with the first ``rows``
+        measurement rows (2: p, v; 4: with g, g'), and those rows of C (cached)."""
+        key = (int(round(dt * 1e6)), rows)
+        hit = self._gains.get(key)
+        if hit is None:
+            C, R = self.C[:rows], self.R[:rows, :rows]
+            phi = expm(self.M * (key[0] * 1e-6))
+            P = dare_filter(phi, C, self._Qd(key[0] * 1e-6), R)
+            K = np.linalg.solve(C @ P @ C.T + R, C @ P).T
+            hit = (K, C)
+            if len(self._gains) > 64:
+                self._gains.clear()
+            self._gains[key] = hit
+        return hit
 
 
-class LagAwareEstimator:
-    """``step(dt, y, a_nom, lag_meas=None)``; keeps ``F_hat`` (command level) and ``F_dot``.
-
-    ``lag_meas`` (3x2, or a function of the vertical estimate returning one): the
-    attack's share of the achieved acceleration and its rate per axis, [g, g'],
-    measured from ATTITUDE (``attitude_accel``).  A lagged axis uses it when given;
-    without it the filter runs on position and velocity alone.
-    """
-
-    def __init__(self, wn, zeta, omega: float = 0.0, design: LagAwareDesign | None = None):
-        d = design or LagAwareDesign()
-        wn = as_vector(wn, 3, "lag wn")
-        zeta = as_vector(zeta, 3, "lag zeta")
-        self.design = d
-        self.axes = [_Axis(float(wn[i]), float(zeta[i]), float(omega), d) for i in range(3)]
-        self.F_hat = np.zeros(3)
-        self.F_dot = np.zeros(3)
-        self.harmonic = np.zeros(3)
-        self.used_attitude = False
-
-    def reset(self, y) -> None:
-        y = as_vector(y, 6, "y")
-        for i, ax in enumerate(self.axes):
-            P0 = np.diag([self.design.sigma_p ** 2, self.design.sigma_v ** 2] + [1.0] * (ax.n - 2))
-            if "F" in ax.idx:
-                P0[ax.idx["F"], ax.idx["F"]] = 1.0e2
-            ax.reset(y[i], y[3 + i], P0)
-        self.F_hat[:] = 0.0
-        self.F_dot[:] = 0.0
-        self.harmonic[:] = 0.0
-
-    def rebase(self, a_nom) -> None:
-        for i, ax in enumerate(self.axes):
-            if ax.u is not None:
-                ax.u = float(a_nom[i])
-
-    def step(self, dt: float, y, a_nom, lag_meas=None) -> np.ndarray:
-        """Advance over ``dt``.  The attitude gives the horizontal acceleration only
-        once the thrust, i.e. the vertical acceleration, is known, so the vertical
-        axis (never lagged) is updated first and a callable ``lag_meas`` gets the
-        updated vertical expectation a_z = a_nom_z + F_hat_z."""
-        y = np.asarray(y, dtype=float)
-        a_nom = np.asarray(a_nom, dtype=float)
-        self.used_attitude = False
-        meas = lag_meas
-        for i in (2, 0, 1):
-            if i != 2 and callable(meas):
-                meas = meas(a_nom[2] + self.F_hat[2])
-            ax = self.axes[i]
-            z = [y[i], y[3 + i]]
-            if ax.lagged and meas is not None and not callable(meas):
-                z += [float(meas[i][0]), float(meas[i][1])]
-                self.used_attitude = True
-            ax.step(dt, np.array(z), float(a_nom[i]))
-            k = ax.idx
-            h = ax.s[k["h"]] if "h" in k else 0.0
-            self.harmonic[i] = h
-            self.F_hat[i] = ax.s[k["F"]] + h
-            self.F_dot[i] = ax.s[k["Fd"]] + (ax.s[k["hd"]] if "hd" in k else 0.0)
-        return self.F_hat
-
-    def predict(self, tau: float, ramp: bool = True) -> np.ndarray:
-        """F_hat extrapolated ``tau`` seconds ahead: the harmonic part exactly along its
-        known frequency, the rest along its estimated ramp when ``ramp``."""
-        out = np.empty(3)
-        for i, ax in enumerate(self.axes):
-            k = ax.idx
-            f = ax.s[k["F"]] + (ax.s[k["Fd"]] * tau if ramp else 0.0)
-            if "h" in k:
-                w = ax.omega
-                h, hd = ax.s[k["h"]], ax.s[k["hd"]]
-                f += h * np.cos(w * tau) + hd / w * np.sin(w * tau)
-            out[i] = f
-        return out
+def dare_filter(phi: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                tol: float = 1e-12, max_iter: int = 60) -> np.ndarray:
+    """Steady-state predicted covariance P of x_k+1 = phi x_k + w (Q), y = C x + v (R):
+    P = phi (P - P C' (C P C' + R)^-1 C P) phi' + Q, by the structured doubling
+    algorithm (quadratic convergence; the dual of the control-form iteration with
+    A = phi', B = C')."""
+    n = phi.shape[0]
+    A = phi.T.copy()
+    G = C.T @ np.linalg.solve(R, C)
+    H = Q.copy()
+    eye = np.eye(n)
+    for _ in range(max_iter):
+        W = eye + G @ H
+        A_W = np.linalg.solve(W.T, A.T).T  # A W^-1
+        G_new = G + A_W @ G @ A.T
+        H_new = H + A.T @ H @ np.linalg.solve(W, A)
+        A = A_W @ A
+        done = np.max(np.abs(H_new - H)) <= tol * max(1.0, np.max(np.abs(H_new)))
+        G, H = G_new, H_new
+        if done:
+            break
+    else:
+        raise ValueError("lag-aware filter: the Riccati iteration did not converge")
+    return 0.5 * (H + H.T)
 
 
 def attitude_accel(attitude, rates, vertical_accel: float, gravity: float = 9.80665):
@@ -258,20 +200,21 @@ def attitude_accel(attitude, rates, vertical_accel: float, gravity: float = 9.80
     neglected (it is small while the guard keeps the vertical command steady).
     Returns (a, a') as 3-vectors with zero vertical entries.
     """
-    ph, th, ps = attitude
-    p, q, _ = rates
-    cph, sph = np.cos(ph), np.sin(ph)
-    cth, sth = np.cos(th), np.sin(th)
-    cps, sps = np.cos(ps), np.sin(ps)
-    Rm = np.array([[cps * cth, cps * sth * sph - sps * cph, cps * sth * cph + sps * sph],
-                   [sps * cth, sps * sth * sph + cps * cph, sps * sth * cph - cps * sph],
-                   [-sth, cth * sph, cth * cph]])
-    b3 = Rm[:, 2]
-    b3d = Rm[:, 0] * q - Rm[:, 1] * p
+    ph, th, ps = float(attitude[0]), float(attitude[1]), float(attitude[2])
+    p, q = float(rates[0]), float(rates[1])
+    cph, sph = math.cos(ph), math.sin(ph)
+    cth, sth = math.cos(th), math.sin(th)
+    cps, sps = math.cos(ps), math.sin(ps)
+    # columns of R = Rz(psi) Ry(theta) Rx(phi)
+    r0 = (cps * cth, sps * cth, -sth)
+    r1 = (cps * sth * sph - sps * cph, sps * sth * sph + cps * cph, cth * sph)
+    b3 = (cps * sth * cph + sps * sph, sps * sth * cph - cps * sph, cth * cph)
+    b3d = (r0[0] * q - r1[0] * p, r0[1] * q - r1[1] * p, r0[2] * q - r1[2] * p)
     bz = max(b3[2], 0.1)
-    T = (gravity - vertical_accel) / bz
-    a = np.array([-T * b3[0], -T * b3[1], 0.0])
+    g_az = gravity - vertical_accel
+    T = g_az / bz
+    a = np.array((-T * b3[0], -T * b3[1], 0.0))
     # d/dt (b3_h / b3_z) = (b3d_h b3_z - b3_h b3d_z) / b3_z^2
-    ad = np.array([-(gravity - vertical_accel) * (b3d[0] * bz - b3[0] * b3d[2]) / (bz * bz),
-                   -(gravity - vertical_accel) * (b3d[1] * bz - b3[1] * b3d[2]) / (bz * bz), 0.0])
+    k = g_az / (bz * bz)
+    ad = np.array((-k * (b3d[0] * bz - b3[0] * b3d[2]), -k * (b3d[1] * bz - b3[1] * b3d[2]), 0.0))
     return a, ad

@@ -22,6 +22,7 @@ mass has none; a multirotor's attitude loop puts a second-order lag on x and y.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -177,61 +178,28 @@ class VehicleModel:
         return out
 
 
-class LagFilter:
-    """The vehicle's response lag applied to a known acceleration command (``ResponseLag``).
+def lag_model(lag: ResponseLag):
+    """The response lag as a linear system: l' = M l + N u, achieved a = C l + D u.
 
-    Per lagged axis: [a; a']' = [[0, 1], [-wn^2, -2 zeta wn]] [a; a'] + [0; wn^2] u,
-    sampled exactly with first-order hold on u.  Axes without lag pass u through.
-    ``step(dt, u)`` returns the achieved acceleration the model predicts at the end
-    of the step; ``rebase(u)`` replaces the held input after a setpoint change.
+    Per lagged axis i two states [a_i; a_i']:  a_i'' = wn^2 (u_i - a_i) - 2 zeta wn a_i';
+    an axis without lag passes u through (D_ii = 1).  Returns (axes, M, N, C, D) with
+    ``axes`` the lagged axis indices.
     """
-
-    def __init__(self, lag: ResponseLag):
-        from .linalg import Discretizer
-
-        self.lag = lag
-        self.axes = [i for i, w in enumerate(lag.wn) if w > 0]
-        k = len(self.axes)
-        M = np.zeros((2 * k, 2 * k))
-        N = np.zeros((2 * k, 3))
-        for j, i in enumerate(self.axes):
-            wn, z = lag.wn[i], lag.zeta[i]
-            M[2 * j, 2 * j + 1] = 1.0
-            M[2 * j + 1, 2 * j] = -wn * wn
-            M[2 * j + 1, 2 * j + 1] = -2.0 * z * wn
-            N[2 * j + 1, i] = wn * wn
-        self._disc = Discretizer(M, N) if k else None
-        self.s = np.zeros(2 * k)
-        self.out = np.zeros(3)
-        self.rate = np.zeros(3)  # d/dt of ``out`` on lagged axes
-        self._u = None
-
-    def reset(self, u) -> None:
-        u = np.asarray(u, dtype=float)
-        for j, i in enumerate(self.axes):
-            self.s[2 * j] = u[i]
-            self.s[2 * j + 1] = 0.0
-        self.out = u.copy()
-        self._u = u.copy()
-
-    def rebase(self, u) -> None:
-        self._u = np.asarray(u, dtype=float).copy()
-
-    def step(self, dt: float, u) -> np.ndarray:
-        u = np.asarray(u, dtype=float)
-        if self._u is None:
-            self.reset(u)
-            return self.out
-        out = u.copy()
-        if self._disc is not None:
-            phi, g0, g1 = self._disc(dt)
-            self.s = phi @ self.s + g0 @ self._u + g1 @ (u - self._u)
-            for j, i in enumerate(self.axes):
-                out[i] = self.s[2 * j]
-                self.rate[i] = self.s[2 * j + 1]
-        self.out = out
-        self._u = u.copy()
-        return out
+    axes = [i for i in range(3) if lag.wn[i] > 0]
+    k = len(axes)
+    M = np.zeros((2 * k, 2 * k))
+    N = np.zeros((2 * k, 3))
+    C = np.zeros((3, 2 * k))
+    D = np.eye(3)
+    for j, i in enumerate(axes):
+        wn, z = lag.wn[i], lag.zeta[i]
+        M[2 * j, 2 * j + 1] = 1.0
+        M[2 * j + 1, 2 * j] = -wn * wn
+        M[2 * j + 1, 2 * j + 1] = -2.0 * z * wn
+        N[2 * j + 1, i] = wn * wn
+        C[i, 2 * j] = 1.0
+        D[i, i] = 0.0
+    return axes, M, N, C, D
 
 
 @dataclass(frozen=True)
@@ -250,10 +218,19 @@ class Envelope:
     az_max: float = 0.95 * 9.80665
 
     def clip(self, a: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
-        a = np.asarray(a, dtype=float).copy()
-        a[2] = min(max(a[2], self.az_min), self.az_max)
-        h = float(np.hypot(a[0], a[1]))
-        lim = (gravity - a[2]) * np.tan(self.max_tilt)
+        """``a`` itself when the vehicle can follow it, else a clipped copy."""
+        az = float(a[2])
+        azc = min(max(az, self.az_min), self.az_max)
+        h = math.hypot(float(a[0]), float(a[1]))
+        lim = (gravity - azc) * self._tan
+        if azc == az and (h <= lim or lim <= 0):
+            return a
+        out = np.array(a, dtype=float)
+        out[2] = azc
         if h > lim > 0:
-            a[:2] *= lim / h
-        return a
+            out[:2] *= lim / h
+        return out
+
+    @property
+    def _tan(self) -> float:
+        return math.tan(self.max_tilt)

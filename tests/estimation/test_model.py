@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from mavguard.estimation.model import Envelope, LagFilter, Reference, ResponseLag, VehicleModel
+from mavguard.estimation.linalg import Discretizer
+from mavguard.estimation.model import Envelope, Reference, ResponseLag, VehicleModel, lag_model
 from mavguard.identify import second_order_step
 from sitl_mock.attacks import Bias
 from sitl_mock.dynamics import GRAVITY, Params, PointMass, RigidBody, Setpoint, position_control
@@ -81,18 +82,21 @@ def test_gravity_is_plus_z_and_the_plant_hovers_on_its_setpoint(cls):
         assert pl.state.thrust == pytest.approx(Params().mass * GRAVITY, rel=1e-6)
 
 
-def test_lag_filter_reproduces_the_second_order_step_response():
+def test_lag_model_reproduces_the_second_order_step_response():
     lag = ResponseLag((15.0, 10.0, 0.0), (0.65, 0.9, 0.7))
-    f = LagFilter(lag)
-    f.reset(np.zeros(3))
+    axes, M, N, C, D = lag_model(lag)
+    assert axes == [0, 1]
+    phi, g0, g1 = Discretizer(M, N)(0.005)
+    u = np.array([1.0, 2.0, 3.0])
+    s = np.zeros(M.shape[0])
     t, out = [], []
     for k in range(1, 200):
-        out.append(f.step(0.005, np.array([1.0, 2.0, 3.0])).copy())
+        s = phi @ s + g0 @ u  # a held step: first-order hold with equal ends
+        out.append(C @ s + D @ u)
         t.append(k * 0.005)
     out, t = np.array(out), np.array(t)
-    # the first step ramps the input from 0 (first-order hold), so compare after it
-    np.testing.assert_allclose(out[1:, 0], second_order_step(t[1:] - 0.0025, 15.0, 0.65), atol=0.01)
-    np.testing.assert_allclose(out[1:, 1] / 2.0, second_order_step(t[1:] - 0.0025, 10.0, 0.9), atol=0.01)
+    np.testing.assert_allclose(out[:, 0], second_order_step(t, 15.0, 0.65), atol=1e-12)
+    np.testing.assert_allclose(out[:, 1] / 2.0, second_order_step(t, 10.0, 0.9), atol=1e-12)
     np.testing.assert_allclose(out[:, 2], 3.0)  # no lag on z
 
 

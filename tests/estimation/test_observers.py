@@ -154,3 +154,40 @@ def test_rao_estimate_converges_to_the_attack():
     # times the ramp, plus the sampling.
     assert errs[6.0] < 0.05, errs[6.0]
     assert max(v for k, v in errs.items() if k >= 2.0) < 0.1
+
+
+def test_the_engine_runs_the_same_observers_as_the_reference_implementations():
+    """The engine stacks the observers into one sampled system; on the point-mass
+    configuration (no lag) it must give what the standalone classes give, step by step."""
+    from mavguard.estimation.engine import Engine
+
+    from .helpers import POINT_MASS
+
+    cfg = POINT_MASS.engine_config(GAINS, compensation="none")
+    engine = Engine(cfg)
+    uio, rao = UIO(**GAINS["uio"]), RAO(**GAINS["rao"])
+    iv = IntervalObserver(GAINS["interval"]["Psi"], D, MODEL.dd_lower, MODEL.dd_upper,
+                          noise_bound=np.zeros(6), accel_bound=cfg.accel_allowance)
+    attack = Bias(onset=2.0, delta_inf=(5.0, 5.0, -5.0), varpi=(0.6, 0.5, 0.0))
+
+    def fa(t):
+        p, v, a = circle(t)
+        return MODEL.attack_effect(Reference(p, v, a), *attack.at(t))[None, :]
+    rng = np.random.default_rng(13)
+    t_prev = None
+    for t, x, u, _ in closed_loop(1, 6.0, attack=fa):
+        t = t + (rng.uniform(-0.004, 0.004) if t > 0 else 0.0)  # jittered timestamps
+        p, v, a = circle(t)
+        ref = Reference(p, v, a)
+        out = engine.step(t, x[0, :3], x[0, 3:], ref)
+        u_ref = MODEL.control(x[0], ref)
+        dt, t_prev = (0.0 if t_prev is None else t - t_prev), t
+        if dt <= 0:
+            uio.reset(x[0]), iv.reset(x[0]), rao.reset(x[0])
+            iv.step(0.0, x[0], u_ref), rao.step(0.0, x[0], u_ref)
+            continue
+        uio.step(dt, x[0]), iv.step(dt, x[0], u_ref), rao.step(dt, x[0], u_ref)
+        np.testing.assert_allclose(out.x_tilde, uio.x_tilde, atol=1e-9)
+        np.testing.assert_allclose(out.upper, iv.upper, atol=1e-9)
+        np.testing.assert_allclose(out.lower, iv.lower, atol=1e-9)
+        np.testing.assert_allclose(out.F_hat, rao.F_hat, atol=1e-7, rtol=1e-9)
