@@ -3,6 +3,7 @@
     mavguard sim       in-process reproduction of the paper (lockstep, no sockets)
     mavguard design    synthesise the observer gains (LMIs, cvxpy) into a gains file
     mavguard identify  identify the vehicle's response lag from a step response
+    mavguard proxy     the guard as a UDP proxy between a GCS and a vehicle
 
 A user mistake (a bad file, a bad option) prints one line on stderr and exits 2;
 nothing here prints a traceback for it.
@@ -285,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--step", type=_positive(float), default=0.5, metavar="M_S2",
                    help="acceleration step size (default 0.5 m/s^2)")
     i.set_defaults(func=_cmd_identify)
+
+    from .proxy.daemon import add_parser as _add_proxy  # mavguard proxy (mavguard/proxy/)
+    _add_proxy(sub)
     return p
 
 

@@ -1,0 +1,25 @@
+"""The guard as a daemon: a MAVLink UDP proxy between a ground station and a vehicle.
+
+    GCS <--udp--> [ links -> loop (hot path: split, compensate, send) ] <--udp--> vehicle
+                                 |  entries (what the stages need)
+                                 v
+                  guard (decode, per-vehicle state) -> stages:
+                  detect, compensate, telemetry (rates), alert, record, status
+
+Modules:
+
+- ``links``:      the URL table (udpin / udp / udpout) and the UDP transports
+- ``loop``:       the forwarding loop (``Forwarder``) and where the stages run (thread / inline)
+- ``guard``:      the event stream: decoding, per-vehicle state, hook dispatch, outbox
+- ``vehicle``:    per-sysid state, setpoint interpretation, vehicle clock, rate meter
+- ``detect``, ``compensate``, ``telemetry``, ``alert``, ``record``, ``status``: the stages
+- ``daemon``:     ``mavguard proxy`` (options, ready line, signals, summary)
+
+See docs/proxy.md.
+"""
+
+from .guard import Guard, GuardOptions
+from .links import LinkError, open_link, parse_url
+from .loop import Forwarder, StopFlag
+
+__all__ = ["Guard", "GuardOptions", "Forwarder", "StopFlag", "LinkError", "open_link", "parse_url"]

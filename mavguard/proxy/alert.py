@@ -1,0 +1,133 @@
+"""Alert: tell the operator.  A STATUSTEXT to the GCS and a structured log line.
+
+On every flag transition (the detector's verdict, or its "compensated" sub-state)
+it logs one JSON line on stderr and sends a STATUSTEXT to the GCS from the
+vehicle's system id (component ``--compid``, the guard), so the GCS shows it as the
+vehicle's message.  Severity by flag:
+
+    flag 0 safe                      NOTICE (5)
+    flag 2 under AUD                 WARNING (4)
+    flag 1 under attack, compensated WARNING (4)
+    flag 1 under attack              CRITICAL (2)
+    flag 3 under AUD and attack      CRITICAL (2)
+
+Other events (fail-open, reboot, telemetry rate too low, unverified telemetry...)
+carry their own severity and say whether they go to the GCS.  STATUSTEXTs are
+rate-limited per vehicle: a burst of 3, then one per ``alert_interval`` wall
+seconds; when the budget is spent the newest flag state waits and goes out as
+soon as it is available (an intermediate state that was superseded is only logged).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from mavguard.estimation.detector import FLAG_NAMES
+from mavguard.protocol import statustext_messages
+
+from .guard import GCS
+
+__all__ = ["AlertStage", "flag_text", "flag_severity"]
+
+BURST = 3
+
+
+def flag_severity(flag: int, compensated: bool) -> int:
+    if flag == 0:
+        return 5
+    if flag == 2 or (flag == 1 and compensated):
+        return 4
+    return 2
+
+
+def flag_text(flag: int, compensated: bool, f_norm: Optional[float]) -> str:
+    f = "" if f_norm is None else f" |F|={f_norm:.1f}"
+    if flag == 0:
+        return "mavguard: safe"
+    if flag == 1:
+        return ("mavguard: attack compensated" if compensated else "mavguard: ATTACK on setpoints") + f
+    if flag == 2:
+        return "mavguard: disturbance (AUD)"
+    return "mavguard: ATTACK and disturbance" + ("" if not compensated else ", comp.") + f
+
+
+class _Bucket:
+    def __init__(self, interval: float, now: float):
+        self.interval = interval
+        self.tokens = float(BURST)
+        self.t = now
+
+    def take(self, now: float) -> bool:
+        if self.interval <= 0:
+            return True
+        self.tokens = min(BURST, self.tokens + (now - self.t) / self.interval)
+        self.t = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class AlertStage:
+    def __init__(self, statustext: bool = True):
+        self.statustext = statustext
+        self.guard = None
+        self._buckets: dict = {}
+        self._pending: dict = {}  # sysid -> (text, severity) of the newest flag state not yet sent
+        self.transitions: list = []  # (sysid, t_vehicle, flag, compensated)
+        self._chunk_id = 0
+
+    def attach(self, guard) -> None:
+        self.guard = guard
+
+    def _bucket(self, sysid) -> _Bucket:
+        b = self._buckets.get(sysid)
+        if b is None:
+            b = self._buckets[sysid] = _Bucket(self.guard.opts.alert_interval, self.guard.clock())
+        return b
+
+    def _statustext(self, sysid: Optional[int], text: str, severity: int) -> None:
+        self._chunk_id = self._chunk_id % 0xFFFF + 1
+        for msg in statustext_messages(text, severity, self._chunk_id):
+            if self.guard.send(GCS, msg, sysid) is not None:
+                self.guard.counters["statustext_sent"] += 1
+
+    def estimate(self, v, out, smp) -> None:
+        key = (out.flag, out.compensated)
+        if key == v.flag_key:
+            return
+        prev = v.flag_key
+        v.flag_key = key
+        g = self.guard
+        f_norm = float(np.linalg.norm(out.F_hat))
+        self.transitions.append((v.sysid, out.t, out.flag, out.compensated))
+        g.log({"event": "flag", "sysid": v.sysid, "t_vehicle": round(out.t, 4), "flag": out.flag,
+               "name": FLAG_NAMES[out.flag], "compensated": out.compensated,
+               "compensating": out.compensating, "previous": None if prev is None else list(prev),
+               "F_hat": [round(float(x), 4) for x in out.F_hat], "F_hat_norm": round(f_norm, 4),
+               "r": round(float(out.r), 6), "e_p_norm": round(float(np.linalg.norm(out.e_p)), 4)})
+        if not self.statustext or (prev is None and out.flag == 0):
+            return  # the first "safe" is not news
+        text = flag_text(out.flag, out.compensated, f_norm if out.flag in (1, 3) else None)
+        sev = flag_severity(out.flag, out.compensated)
+        if self._bucket(v.sysid).take(g.clock()):
+            self._pending.pop(v.sysid, None)
+            self._statustext(v.sysid, text, sev)
+        else:
+            self._pending[v.sysid] = (text, sev)
+
+    def event(self, ev: dict) -> None:
+        g = self.guard
+        g.log({k: val for k, val in ev.items() if k != "statustext"})
+        if self.statustext and ev.get("statustext"):
+            sysid = ev.get("sysid")
+            if sysid is None or self._bucket(sysid).take(g.clock()):
+                self._statustext(sysid, ev["text"][:150], ev["severity"])
+
+    def tick(self, now: float) -> None:
+        for sysid in list(self._pending):
+            if self._bucket(sysid).take(now):
+                text, sev = self._pending.pop(sysid)
+                self._statustext(sysid, text, sev)

@@ -1,0 +1,138 @@
+"""Compensate: the one stage on the hot path.  It rewrites a GCS setpoint before it is sent.
+
+Called by the forwarding loop for every SET_POSITION_TARGET_LOCAL_NED from the GCS,
+before the datagram goes to the vehicle.  It costs a dictionary look-up unless the
+vehicle's estimator is compensating; then it interprets the setpoint (as the
+vehicle will), asks the engine for the corrected one (``Engine.forward``: it uses
+the correction of the last telemetry sample, it never waits for a new one) and
+re-packs the frame (``protocol.replace_setpoint``: same sysid / compid / seq, new
+CRC, every other byte kept).
+
+What the vehicle receives while compensating:
+
+* ``delivery = "accel"`` (default): position + velocity + acceleration, the
+  acceleration carrying the GCS's feed-forward plus u_c.  A GCS that sent position
+  only gets velocity 0 (its meaning when absent, for PX4 and ArduPilot) and the
+  acceleration u_c; a GCS that sent velocity (+acceleration) without position gets
+  velocity + acceleration.  PX4 offboard and ArduPilot GUIDED both accept these.
+* ``delivery = "offset"``: the position moved by u_c / kp (Eq. 5: the same
+  acceleration demand at the vehicle's position gain), for autopilots that ignore
+  acceleration feed-forward; velocity and acceleration as the GCS sent them.
+
+Fail-open (forwarded unchanged, the detect stage and the alerts are told): the
+stages are stalled or the queue overflowed; the frame is signed and the guard has no
+``--signing-key`` (a rewritten frame would fail the vehicle's signature check); the
+signature does not verify (never re-sign a forgery); the engine raised.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import ardupilotmega as _dialect
+
+from mavguard.protocol import RemoteProtocolError, SigningKeyRequired, decode, replace_setpoint
+from mavguard.protocol.errors import ProtocolError
+
+from .guard import VEHICLE
+from .vehicle import interpret_setpoint
+
+_POS, _VEL, _ACC, _FORCE = 0x007, 0x038, 0x1C0, 0x200
+
+__all__ = ["CompensateStage"]
+
+
+class CompensateStage:
+    def __init__(self, enabled: bool, signing_key=None, refresh: bool = True):
+        self.enabled = enabled
+        self.key = signing_key
+        self.refresh = refresh
+        self.guard = None
+        self.errors = 0
+        self.refreshes = 0
+        self._last: dict = {}  # sysid -> (decoded GCS setpoint, its reference, signed)
+
+    def attach(self, guard) -> None:
+        self.guard = guard
+
+    def transform(self, frame, now: float):
+        """Bytes to send instead of ``frame`` (a GCS setpoint), or None to send it as it is."""
+        if not self.enabled:
+            return None
+        g = self.guard
+        try:
+            sp = decode(frame)
+        except ProtocolError:
+            return None
+        v = g.target(sp.target_system)
+        if v is None or not v.compensating:
+            return None
+        if g.stalled(now):
+            g.fail_open(v, "estimator stalled or queue overflowed")
+            return None
+        try:
+            ref, _ = interpret_setpoint(sp, v.autopilot)
+            if ref is None:
+                return None
+            fwd = v.engine.forward(ref, v.clock.now(now))
+            if fwd is ref:
+                return None
+            if frame.signed and self.key is None:
+                v.rewrite_refused += 1
+                g.fail_open(v, "setpoints are signed and the guard has no --signing-key")
+                return None
+            new = replace_setpoint(frame, position=fwd.position, velocity=fwd.velocity,
+                                   acceleration=fwd.acceleration, signing_key=self.key)
+        except SigningKeyRequired:
+            v.rewrite_refused += 1
+            g.fail_open(v, "setpoints are signed and the guard has no --signing-key")
+            return None
+        except RemoteProtocolError:
+            v.rewrite_refused += 1
+            g.fail_open(v, "a setpoint's signature does not verify with the guard's key")
+            return None
+        except Exception as exc:  # noqa: BLE001 - never let a rewrite stop the frame
+            self.errors += 1
+            g.fail_open(v, f"rewrite failed: {type(exc).__name__}")
+            return None
+        v.rewritten += 1
+        return new
+
+    # -- the correction, delivered when it is computed ----------------------------------
+    def reference(self, v, sp, ref, wall: float) -> None:
+        self._last[v.sysid] = (sp, ref, v.sp_signed)
+
+    def estimate(self, v, out, smp) -> None:
+        """Send the GCS's last setpoint again, corrected with the u_c just computed.
+
+        Without this the correction of sample k reaches the vehicle only with the GCS's
+        next setpoint, 0 to one GCS period later, at a phase nobody controls, while the
+        estimator's model has it in force from sample k on.  The refresh comes from the
+        guard's own identity (like its rate requests), carries the GCS's setpoint
+        (time_boot_ms, targets, frame, yaw) with the corrected fields, and is signed
+        with the guard's key when it has one.
+        """
+        if not (self.enabled and self.refresh and v.compensating):
+            return
+        last = self._last.get(v.sysid)
+        if last is None or last[1] is None or (last[2] and self.key is None):
+            return
+        sp, ref, _ = last
+        fwd = v.engine.forward(ref, out.t)
+        if fwd is ref:
+            return
+        mask = sp.type_mask
+        p = v_ = a = None
+        if fwd.position is not None:
+            p, mask = fwd.position, mask & ~_POS
+        if fwd.velocity is not None:
+            v_, mask = fwd.velocity, mask & ~_VEL
+        if fwd.acceleration is not None:
+            a, mask = fwd.acceleration, mask & ~(_ACC | _FORCE)
+        pick = lambda new, old: old if new is None else tuple(float(c) for c in new)  # noqa: E731
+        xyz = pick(p, (sp.x, sp.y, sp.z))
+        vel = pick(v_, (sp.vx, sp.vy, sp.vz))
+        acc = pick(a, (sp.afx, sp.afy, sp.afz))
+        msg = _dialect.MAVLink_set_position_target_local_ned_message(
+            sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
+            *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
+        if self.guard.send(VEHICLE, msg) is not None:
+            self.refreshes += 1

@@ -1,0 +1,248 @@
+"""``mavguard proxy``: build the stages from the options, bind, print the ready line, run.
+
+stdout carries exactly two JSON lines: ``{"event": "ready", ...}`` once both sockets are
+bound and ``{"event": "stopped", ...}`` (the summary: frames each way, rewrites,
+estimator cost, per-vehicle state, recording counts) when it ends (SIGINT, SIGTERM,
+``--duration``).  Everything else goes to stderr: structured JSON log lines (flag
+transitions, alerts, rate requests) and the one-line periodic status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from typing import Optional
+
+__all__ = ["add_parser", "run", "build", "PROGRAM"]
+
+PROGRAM = "mavguard-proxy"
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "proxy", help="run the guard as a UDP proxy between a GCS and a vehicle",
+        description="Forward every MAVLink byte between a ground control station and a vehicle, read "
+                    "the GCS's setpoints and the vehicle's telemetry, detect attacks on the desired "
+                    "trajectory and (with --mode compensate) cancel them in the setpoints forwarded. "
+                    "Prints one JSON 'ready' line on stdout once both sockets are bound and one "
+                    "'stopped' line with its counters when it ends; logs and status go to stderr.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--gcs", required=True, metavar="URL",
+                   help="the GCS side: udpin:HOST:PORT listens (PORT 0: a free port, named in the ready "
+                        "line), udpout:HOST:PORT sends to a GCS listening there (QGroundControl: "
+                        "udpout:127.0.0.1:14550)")
+    p.add_argument("--vehicle", required=True, metavar="URL",
+                   help="the vehicle side: udpout:HOST:PORT to a vehicle listening there, or "
+                        "udpin:HOST:PORT for a vehicle that sends to us")
+    p.add_argument("--config", metavar="FILE", help="guard configuration (default: configs/guard.toml)")
+    p.add_argument("--gains", metavar="FILE", help="gains file (default: configs/gains/default.json)")
+    p.add_argument("--mode", choices=("monitor", "compensate"), default="monitor",
+                   help="monitor: detect and alert, forward setpoints unchanged; compensate: after "
+                        "detection, correct the setpoints forwarded")
+    p.add_argument("--delivery", choices=("accel", "offset"), default=None,
+                   help="how the correction reaches the vehicle (default: the config's "
+                        "[compensation] delivery): accel = acceleration feed-forward, offset = equivalent "
+                        "position offset for autopilots that ignore feed-forward")
+    p.add_argument("--no-refresh", action="store_true",
+                   help="compensate mode: correct only the GCS's own setpoints; do not also send the "
+                        "corrected setpoint as soon as each correction is computed (docs/proxy.md)")
+    p.add_argument("--rate", type=float, default=None, metavar="HZ",
+                   help="telemetry rate to ask for (default: the config's [telemetry] rate, 50)")
+    p.add_argument("--latency", type=float, default=None, metavar="S",
+                   help="guard -> vehicle latency the estimator predicts across, in vehicle seconds "
+                        "(default: the config's [compensation] latency)")
+    p.add_argument("--record", metavar="OUT.mcap", help="record raw frames and decoded channels to MCAP")
+    p.add_argument("--tlog", metavar="OUT.tlog", help="record both directions to a tlog (MAVProxy, QGC)")
+    p.add_argument("--signing-key", metavar="HEX",
+                   help="MAVLink 2 signing key (64 hex digits): sign what the guard sends, verify the "
+                        "telemetry it estimates on, re-sign the setpoints it rewrites")
+    p.add_argument("--sysid", type=int, default=255, help="system id of the frames the guard sends to the vehicle")
+    p.add_argument("--compid", type=int, default=191,
+                   help="component id of the guard (to the GCS it speaks as this component of the vehicle)")
+    p.add_argument("--no-rate-requests", action="store_true",
+                   help="do not ask the vehicle for telemetry rates (only check and warn)")
+    p.add_argument("--max-behind", type=float, default=0.1, metavar="S",
+                   help="fail-open when a telemetry sample is older than S vehicle seconds when the "
+                        "estimator gets to it")
+    p.add_argument("--pipeline", choices=("thread", "inline"), default="thread",
+                   help="run the stages in a worker thread or inline after forwarding (docs/proxy.md)")
+    p.add_argument("--status-interval", type=float, default=1.0, metavar="S",
+                   help="one status line on stderr every S wall seconds (0: none)")
+    p.add_argument("--no-statustext", action="store_true", help="do not send STATUSTEXT alerts to the GCS")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall seconds")
+    p.set_defaults(func=_cli_entry)
+    return p
+
+
+def _cli_entry(args) -> int:
+    return run(args)
+
+
+def _signing_key(text: Optional[str]) -> Optional[bytes]:
+    from mavguard.cli import UserError
+
+    if text is None:
+        return None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise UserError("--signing-key must be 64 hex digits (32 bytes)") from None
+    if len(key) != 32:
+        raise UserError(f"--signing-key must be 64 hex digits (32 bytes), got {len(text)} digits")
+    return key
+
+
+def build(args, log=None):
+    """(forwarder, guard, record stage, info) from parsed arguments; ``UserError`` for mistakes."""
+    from mavguard.cli import UserError, _gains, _guard_config
+    from mavguard.config import ConfigError
+    from mavguard.estimation.engine import Engine
+
+    from .alert import AlertStage
+    from .compensate import CompensateStage
+    from .detect import DetectStage
+    from .guard import Guard, GuardOptions
+    from .links import LinkError, open_link
+    from .loop import Forwarder
+    from .record import RecordStage
+    from .status import StatusStage
+    from .telemetry import TelemetryStage
+
+    for name in ("sysid", "compid"):
+        if not 1 <= getattr(args, name) <= 255:
+            raise UserError(f"--{name} must be 1..255")
+    if args.max_behind is not None and not args.max_behind > 0:
+        raise UserError("--max-behind must be positive")
+    cfg = _guard_config(args.config)
+    try:
+        if args.delivery is not None:
+            cfg = cfg.updated("compensation", delivery=args.delivery)
+        if args.latency is not None:
+            if not args.latency >= 0:
+                raise UserError("--latency must be >= 0")
+            cfg = cfg.updated("compensation", latency=float(args.latency))
+        if args.rate is not None:
+            if not args.rate > 0:
+                raise UserError("--rate must be positive")
+            cfg = cfg.updated("telemetry", rate=float(args.rate))
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    gains = _gains(args.gains)
+    key = _signing_key(args.signing_key)
+    comp_mode = cfg.compensation.mode
+    try:
+        configs = {"monitor": cfg.engine_config(gains, compensation="none"),
+                   "compensate": cfg.engine_config(gains, compensation=comp_mode)}
+        Engine(configs[args.mode])  # fail now, not on the first sample
+    except (ValueError, KeyError, TypeError) as exc:
+        raise UserError(f"the configuration and gains do not fit: {exc}") from None
+
+    def make_engine(mode: str):
+        return Engine(configs[mode])
+
+    opts = GuardOptions(mode=args.mode, signing_key=key, sysid=args.sysid, compid=args.compid,
+                        request_rates=not args.no_rate_requests, max_behind=args.max_behind,
+                        status_interval=args.status_interval)
+    recording = bool(args.record or args.tlog)
+    for path in (args.record, args.tlog):
+        if path:
+            d = os.path.dirname(os.path.abspath(path))
+            if not os.path.isdir(d):
+                raise UserError(f"cannot write {path}: directory {d} does not exist")
+    gcs = vehicle = None
+    try:
+        gcs = open_link(args.gcs)
+        vehicle = open_link(args.vehicle)
+    except LinkError as exc:
+        if gcs is not None:
+            gcs.close()
+        raise UserError(f"{exc}") from None
+    record = None
+    try:
+        if recording:
+            meta = {"program": PROGRAM, "mode": args.mode, "delivery": cfg.compensation.delivery,
+                    "config": str(cfg.source), "gcs": gcs.url, "vehicle": vehicle.url,
+                    "config_toml": json.dumps(cfg.to_dict())}
+            record = RecordStage(args.record, args.tlog, metadata=meta)
+    except OSError as exc:
+        gcs.close()
+        vehicle.close()
+        raise UserError(f"cannot write the recording: {exc.strerror or exc}") from None
+    compensate = CompensateStage(args.mode == "compensate", key, refresh=not args.no_refresh)
+    stages = [DetectStage(make_engine, args.mode), compensate,
+              TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
+              AlertStage(statustext=not args.no_statustext), StatusStage(args.status_interval)]
+    if record is not None:
+        stages.append(record)
+    guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
+    fwd = Forwarder(gcs, vehicle, guard, compensate, pipeline=args.pipeline, recording=recording)
+    info = {"mode": args.mode, "compensation": comp_mode if args.mode == "compensate" else "none",
+            "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
+            "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
+            "estimator": cfg.estimator.kind, "pipeline": args.pipeline}
+    if args.mode == "compensate" and comp_mode == "none":
+        guard.log({"event": "warning", "text": "--mode compensate with [compensation] mode = none: "
+                   "nothing will be corrected"})
+    return fwd, guard, record, info
+
+
+def _emit(doc: dict) -> None:
+    sys.stdout.write(json.dumps(doc, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)) + "\n")
+    sys.stdout.flush()
+
+
+def run(args) -> int:
+    from mavguard.cli import UserError
+
+    from .loop import StopFlag
+
+    if args.duration is not None and not args.duration > 0:
+        raise UserError("--duration must be positive")
+    t0 = time.monotonic()
+    fwd, guard, record, info = build(args)
+    stop = StopFlag()
+
+    def handler(signum, _frame):
+        stop.set("signal " + signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        signal.set_wakeup_fd(fwd._wake_w, warn_on_full_buffer=False)
+    except (ValueError, OSError):
+        pass
+    _emit({"event": "ready", "program": PROGRAM, "pid": os.getpid(), "gcs": fwd.gcs.url,
+           "vehicle": fwd.vehicle.url, **info, "record": args.record, "tlog": args.tlog,
+           "signing": args.signing_key is not None, "duration": args.duration})
+    reason = "stopped"
+    try:
+        reason = fwd.run(stop, args.duration)
+    finally:
+        try:
+            guard.done()
+        finally:
+            try:
+                signal.set_wakeup_fd(-1)
+            except (ValueError, OSError):
+                pass
+            fwd.gcs.close()
+            fwd.vehicle.close()
+            fwd.close()
+            for s, h in old.items():
+                signal.signal(s, h)
+    _emit(summary(fwd, guard, record, reason, time.monotonic() - t0))
+    return 0
+
+
+def summary(fwd, guard, record, reason: str, wall: float) -> dict:
+    alert = next((s for s in guard.stages if type(s).__name__ == "AlertStage"), None)
+    flags = [] if alert is None else [
+        {"sysid": s, "t": round(t, 4), "flag": f, "compensated": c} for s, t, f, c in alert.transitions[-500:]]
+    return {"event": "stopped", "program": PROGRAM, "reason": reason, "wall_s": round(wall, 3),
+            "mode": guard.opts.mode, "frames": fwd.stats(), "guard": dict(guard.counters),
+            "vehicles": {str(k): v.summary() for k, v in guard.vehicles.items()},
+            "flags": flags, "recording": {} if record is None else record.counts(),
+            "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}

@@ -1,0 +1,488 @@
+"""The guard's event stream: decode what the forwarding loop saw and dispatch it to stages.
+
+The forwarding loop (``loop.py``) sends every datagram first and then hands what it
+saw to ``Guard.process`` as *entries* (in arrival order, both directions on one
+queue).  ``Guard`` decodes the few message ids the stages need, keeps the
+per-vehicle state (``vehicle.py``) and calls the stages' hooks, mitmproxy style:
+each stage is a small class whose methods are named after the hooks it handles.
+
+Hooks (all optional; ``v`` is a ``VehicleState``, ``wall`` the monotonic wall time
+at which the loop received the datagram):
+
+    vehicle_created(v)                       a new sysid was seen
+    heartbeat(v, msg, wall)                  HEARTBEAT from the vehicle's autopilot
+    command_ack(v, msg, wall)                COMMAND_ACK from the vehicle
+    state(v, msg, wall)                      every LOCAL_POSITION_NED (also the skipped ones)
+    sample(v, sample)                        the newest LOCAL_POSITION_NED, to estimate on
+    estimate(v, out, sample)                 after the engine stepped (``Output``)
+    reference(v, sp, ref, wall)              a GCS setpoint to this vehicle (trusted reference)
+    forwarded(v, sp_sent, rewritten, wall)   the setpoint the vehicle was sent in its place
+    raw(direction, t_ns, items, replaced)    every datagram's frames and garbage
+    guard_frame(direction, data, t_ns)       a frame the guard originated
+    event(ev)                                an alert / warning / state change (dict)
+    status(doc)                              the periodic status (dict)
+    tick(now)                                periodic (about every ``tick_interval`` s)
+    done()                                   shutdown: close files
+
+The hot path has one hook of its own, called before the GCS datagram is sent:
+``transform(frame, now) -> bytes | None`` (the compensate stage).
+
+Stages never touch sockets: frames the guard originates go through ``send`` into an
+outbox that the forwarding loop drains.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+from mavguard.protocol import (
+    Attitude,
+    CommandAck,
+    Frame,
+    Heartbeat,
+    LocalPositionNed,
+    SetPositionTargetLocalNed,
+    Signer,
+    Verdict,
+    Verifier,
+    decode,
+    encode_message,
+)
+from mavguard.protocol.errors import ProtocolError
+
+from .vehicle import AUTOPILOT_INVALID, MAV_TYPE_GCS, AttitudeSample, VehicleState, interpret_setpoint
+
+__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS"]
+
+# entry kinds (first element of a queue entry)
+GCS = 0
+VEHICLE = 1
+
+MSG_HEARTBEAT = Heartbeat.MSG_ID
+MSG_ATTITUDE = Attitude.MSG_ID
+MSG_LPN = LocalPositionNed.MSG_ID
+MSG_ACK = CommandAck.MSG_ID
+MSG_SETPOINT = SetPositionTargetLocalNed.MSG_ID
+#: message ids from the vehicle that the stages need even without recording
+VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK))
+#: ... and from the GCS
+GCS_INTEREST = frozenset((MSG_SETPOINT,))
+
+HOOKS = ("vehicle_created", "heartbeat", "command_ack", "state", "sample", "estimate", "reference",
+         "forwarded", "raw", "guard_frame", "event", "status", "tick", "done")
+
+MAX_VEHICLES = 32
+
+SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4, "notice": 5,
+            "info": 6, "debug": 7}
+
+
+@dataclass
+class GuardOptions:
+    mode: str = "monitor"  # monitor | compensate
+    signing_key: Optional[bytes] = None
+    sysid: int = 255  # identity of the frames the guard sends to the vehicle
+    compid: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER; to the GCS: (vehicle sysid, compid)
+    request_rates: bool = True
+    max_behind: float = 0.1  # vehicle s: a sample older than this when processed -> fail-open
+    stall: float = 0.25  # wall s: the estimator busy this long on one batch -> fail-open
+    max_queue: int = 20000  # entries waiting for the stages; beyond: dropped, fail-open
+    ref_timeout: float = 1.0  # vehicle s without a setpoint: the reference stopped
+    attitude_wait: float = 0.002  # wall s to wait for the ATTITUDE of a sample's time
+    recover_after: float = 3.0  # wall s of healthy estimation before compensation resumes
+    alert_interval: float = 1.0  # wall s between STATUSTEXTs (burst of 3)
+    status_interval: float = 1.0  # wall s between status lines (0: none)
+    tick_interval: float = 0.1
+
+
+@dataclass
+class Sample:
+    """One LOCAL_POSITION_NED to estimate on, with what held when it arrived."""
+
+    t: float
+    p: tuple
+    v: tuple
+    wall: float
+    ref: object  # Reference or None
+    ref_t: Optional[float]
+    attitude: Optional[tuple] = None  # (roll, pitch, yaw, p, q, r) at t
+    att_t: Optional[float] = None  # time of the ATTITUDE sample used
+
+
+class Guard:
+    """The stages' shared context (vehicles, identity, outbox) and the hook dispatcher."""
+
+    def __init__(self, options: GuardOptions, stages: list, *, recording: bool = False,
+                 log: Optional[Callable[[str], None]] = None, clock: Callable[[], float] = time.monotonic,
+                 use_attitude: bool = True):
+        self.opts = options
+        self.stages = list(stages)
+        self.recording = recording
+        self.clock = clock
+        self.use_attitude = use_attitude
+        self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.vehicles: dict[int, VehicleState] = {}
+        self._hooks = {h: [getattr(s, h) for s in self.stages if hasattr(s, h)] for h in HOOKS}
+        for s in self.stages:
+            if hasattr(s, "attach"):
+                s.attach(self)
+        key = options.signing_key
+        self.signer_vehicle = Signer(key, link_id=1) if key else None
+        self.signer_gcs = Signer(key, link_id=2) if key else None
+        self.verifier = Verifier(key) if key else None
+        self._seq: dict[tuple[int, int], int] = {}
+        #: frames the guard originates: (direction, bytes); drained by the forwarding loop
+        self.outbox: deque = deque()
+        self.wake: Callable[[], None] = lambda: None  # set by the loop (thread mode)
+        self._notices: deque = deque()  # fail-open requests from the hot path
+        self._waiting: dict[int, Sample] = {}  # samples waiting for their ATTITUDE
+        self._wait_deadline: dict[int, float] = {}
+        self.busy_since: Optional[float] = None
+        self.overloaded = False
+        self.counters = {"entries": 0, "entries_dropped": 0, "decode_errors": 0, "stage_errors": 0,
+                         "fail_open_events": 0, "guard_frames_to_vehicle": 0,
+                         "guard_frames_to_gcs": 0, "statustext_sent": 0, "vehicles_refused": 0}
+        self._lock = threading.Lock()
+        self._stage_error_logged: set = set()
+
+    # -- dispatch -------------------------------------------------------------------
+    def dispatch(self, hook: str, *args) -> None:
+        for fn in self._hooks[hook]:
+            try:
+                fn(*args)
+            except Exception as exc:  # a stage's bug must not stop the others or the link
+                self.counters["stage_errors"] += 1
+                name = f"{type(getattr(fn, '__self__', fn)).__name__}.{hook}"
+                if name not in self._stage_error_logged:
+                    self._stage_error_logged.add(name)
+                    self.log({"event": "stage_error", "stage": name, "error": repr(exc)})
+
+    def log(self, obj: dict) -> None:
+        """One structured (JSON) log line on stderr."""
+        try:
+            self._log(json.dumps(obj, default=_json_default, allow_nan=False))
+        except ValueError:
+            self._log(json.dumps(_nan_to_none(obj), default=_json_default))
+
+    def event(self, kind: str, text: str, severity: str = "info", v: Optional[VehicleState] = None,
+              statustext: bool = False, **fields) -> None:
+        """An event for the stages: logged, recorded, and sent to the GCS if ``statustext``."""
+        ev = {"event": kind, "severity": SEVERITY[severity], "text": text,
+              "sysid": None if v is None else v.sysid,
+              "t_vehicle": None if v is None else v.clock.t, "statustext": statustext, **fields}
+        self.dispatch("event", ev)
+
+    # -- frames the guard sends ------------------------------------------------------
+    def _next_seq(self, sysid: int, compid: int) -> int:
+        k = (sysid, compid)
+        s = self._seq.get(k, -1) + 1 & 0xFF
+        self._seq[k] = s
+        return s
+
+    def send(self, direction: int, msg, sysid: Optional[int] = None) -> Optional[bytes]:
+        """Queue a pymavlink message the guard originates towards the vehicle or the GCS.
+
+        Towards the vehicle it comes from (``opts.sysid``, ``opts.compid``); towards the
+        GCS from (the vehicle's sysid, ``opts.compid``), so a GCS shows it as a component
+        of that vehicle.  Signed with the guard's key when one is given.
+        """
+        o = self.opts
+        sys_ = o.sysid if direction == VEHICLE or sysid is None else sysid
+        signer = self.signer_vehicle if direction == VEHICLE else self.signer_gcs
+        try:
+            data = encode_message(msg, sysid=sys_, compid=o.compid, seq=self._next_seq(sys_, o.compid),
+                                  signer=signer)
+        except ProtocolError as exc:
+            self.log({"event": "encode_error", "error": str(exc)})
+            return None
+        self.outbox.append((direction, data))
+        if self.recording:
+            self.dispatch("guard_frame", direction, data, time.time_ns())
+        self.counters["guard_frames_to_vehicle" if direction == VEHICLE else "guard_frames_to_gcs"] += 1
+        self.wake()
+        return data
+
+    # -- fail-open ---------------------------------------------------------------------
+    def fail_open(self, v: VehicleState, reason: str) -> None:
+        """Stop rewriting ``v``'s setpoints at once (any thread); the stages hear of it next."""
+        if v.fail_open is None:
+            v.fail_open = reason
+            v.fail_open_since = self.clock()
+            v.healthy_since = None
+            self._notices.append((v.sysid, reason))
+
+    def stalled(self, now: float) -> bool:
+        """The stages are stuck on one batch or the queue overflowed: forward unchanged."""
+        b = self.busy_since
+        return self.overloaded or (b is not None and now - b > self.opts.stall)
+
+    # -- vehicles ---------------------------------------------------------------------
+    def vehicle(self, sysid: int) -> Optional[VehicleState]:
+        """The state of ``sysid``, created on first sight (None beyond ``MAX_VEHICLES``)."""
+        v = self.vehicles.get(sysid)
+        if v is None:
+            if len(self.vehicles) >= MAX_VEHICLES:
+                self.counters["vehicles_refused"] += 1
+                return None
+            v = VehicleState(sysid)
+            self.dispatch("vehicle_created", v)
+            self.vehicles[sysid] = v
+        return v
+
+    def target(self, target_system: int) -> Optional[VehicleState]:
+        """The vehicle a GCS message addresses (0: broadcast, meaningful with one vehicle)."""
+        v = self.vehicles.get(target_system)
+        if v is None and target_system == 0 and len(self.vehicles) == 1:
+            v = next(iter(self.vehicles.values()))
+        return v
+
+    def _verified(self, frame: Frame, v: Optional[VehicleState]) -> bool:
+        ver = self.verifier
+        if ver is None:
+            return True
+        verdict = ver.verify(frame)
+        if verdict is Verdict.OK:
+            return True
+        if v is not None:
+            v.unverified += 1
+            if v.unverified in (1, 100) or v.unverified % 1000 == 0:
+                self.event("telemetry_unverified",
+                           f"mavguard: telemetry {verdict.value}; not used",
+                           "critical", v, statustext=True, count=v.unverified, msgid=frame.msgid)
+        return False
+
+    # -- the event stream ---------------------------------------------------------------
+    def process(self, batch) -> None:
+        """Handle a batch of entries from the forwarding loop (arrival order)."""
+        self.busy_since = self.clock()
+        try:
+            self._take_notices()
+            pending: dict[int, Sample] = {}
+            for entry in batch:
+                self.counters["entries"] += 1
+                if entry[0] == GCS:
+                    self._from_gcs(entry)
+                else:
+                    self._from_vehicle(entry, pending)
+            now = self.clock()
+            for sysid, smp in pending.items():
+                old = self._waiting.pop(sysid, None)
+                if old is not None:
+                    self.vehicles[sysid].skipped += 1
+                self._waiting[sysid] = smp
+                self._wait_deadline.setdefault(sysid, smp.wall + self.opts.attitude_wait)
+            self._run_waiting(now)
+        finally:
+            self.busy_since = None
+
+    def next_deadline(self) -> Optional[float]:
+        return min(self._wait_deadline.values()) if self._wait_deadline else None
+
+    def _run_waiting(self, now: float, force: bool = False) -> None:
+        for sysid in list(self._waiting):
+            smp = self._waiting[sysid]
+            v = self.vehicles[sysid]
+            att = v.attitude
+            # wait (briefly) only for an ATTITUDE stream that exists and lags this sample
+            ready = (not self.use_attitude or force or att is None or att.t >= smp.t
+                     or now >= self._wait_deadline[sysid])
+            if not ready:
+                continue
+            del self._waiting[sysid]
+            del self._wait_deadline[sysid]
+            if self.use_attitude:
+                self._attach_attitude(v, smp)
+            self.dispatch("sample", v, smp)
+
+    def _attach_attitude(self, v: VehicleState, smp: Sample) -> None:
+        cands = [a for a in (v.attitude, v.attitude_prev) if a is not None]
+        if not cands:
+            return
+        best = min(cands, key=lambda a: abs(a.t - smp.t))  # the nearest in time, then extrapolated
+        smp.attitude = best.at(smp.t)
+        smp.att_t = best.t
+
+    def idle(self, now: float) -> None:
+        """Deadlines and periodic work when no entry came (called by the loop)."""
+        self.busy_since = now
+        try:
+            self._take_notices()
+            if self._waiting:
+                self._run_waiting(now)
+        finally:
+            self.busy_since = None
+
+    def tick(self, now: float) -> None:
+        self._take_notices()
+        self.dispatch("tick", now)
+
+    def done(self) -> None:
+        if self._waiting:
+            self._run_waiting(self.clock(), force=True)
+        self.dispatch("done")
+
+    def _take_notices(self) -> None:
+        while self._notices:
+            sysid, reason = self._notices.popleft()
+            v = self.vehicles.get(sysid)
+            if v is not None:
+                self.counters["fail_open_events"] += 1
+                self.event("fail_open", f"mavguard: FAIL-OPEN, setpoints unchanged: {reason}"[:150],
+                           "critical", v, statustext=True, reason=reason)
+
+    def _from_gcs(self, entry) -> None:
+        _, t_ns, wall, items, replaced = entry
+        if self.recording:
+            self.dispatch("raw", GCS, t_ns, items, replaced)
+        for item in items:
+            if type(item) is not Frame or item.msgid != MSG_SETPOINT:
+                continue
+            try:
+                sp = decode(item)
+            except ProtocolError:
+                self.counters["decode_errors"] += 1
+                continue
+            v = self.target(sp.target_system)
+            if v is None:
+                continue
+            v.setpoints += 1
+            v.sp_signed = item.signed
+            ref, why = interpret_setpoint(sp, v.autopilot)
+            if ref is None:
+                v.setpoints_unusable += 1
+                if v.ref_problem != why:
+                    self.event("reference_unusable", f"setpoint not usable as a reference: {why}",
+                               "warning", v, reason=why)
+                v.ref_problem = why
+                if not why.endswith("(rejected)"):  # PX4 keeps its previous setpoint; otherwise unknown
+                    v.ref = None
+            else:
+                if v.ref_problem is not None and v.ref is None:
+                    self.event("reference_usable", "setpoints usable as a reference again", "info", v)
+                v.ref_problem = None
+                v.ref = ref
+                v.ref_t = v.clock.now(wall)
+            self.dispatch("reference", v, sp, ref, wall)
+            new = replaced.get(item) if replaced else None
+            if new is not None:
+                try:
+                    sent = decode(Frame(new, 0, len(new), MSG_SETPOINT, item.crc_status))
+                except ProtocolError:
+                    sent = sp
+            else:
+                sent = sp
+            self.dispatch("forwarded", v, sent, new is not None, wall)
+
+    def _from_vehicle(self, entry, pending: dict) -> None:
+        _, t_ns, wall, items = entry
+        if self.recording:
+            self.dispatch("raw", VEHICLE, t_ns, items, None)
+        for item in items:
+            if type(item) is not Frame:
+                continue
+            mid = item.msgid
+            if mid not in VEHICLE_INTEREST:
+                continue
+            try:
+                msg = decode(item)
+            except ProtocolError:
+                self.counters["decode_errors"] += 1
+                continue
+            sysid = item.sysid
+            if mid == MSG_HEARTBEAT:
+                if msg.autopilot == AUTOPILOT_INVALID or msg.type == MAV_TYPE_GCS:
+                    continue  # a GCS, a companion, the guard itself: not a vehicle
+                v = self.vehicle(sysid)
+                if v is None or (v.compid is not None and item.compid != v.compid):
+                    continue
+                if not self._verified(item, v):
+                    continue
+                v.compid = item.compid
+                v.autopilot, v.mav_type = msg.autopilot, msg.type
+                v.base_mode, v.custom_mode = msg.base_mode, msg.custom_mode
+                self.dispatch("heartbeat", v, msg, wall)
+                continue
+            v = self.vehicles.get(sysid)
+            if mid == MSG_ACK:
+                if v is not None:
+                    self.dispatch("command_ack", v, msg, wall)
+                continue
+            if v is None:
+                v = self.vehicle(sysid)
+                if v is None:
+                    continue
+            if v.compid is not None and item.compid != v.compid:
+                continue  # another component's (a gimbal's ATTITUDE ...)
+            if not self._verified(item, v):
+                continue
+            t = msg.time_boot_ms / 1000.0
+            if mid == MSG_ATTITUDE:
+                v.attitude_rate.add(t)
+                prev = v.attitude
+                if prev is not None and t <= prev.t:
+                    if prev.t - t > 0.5:
+                        prev = None  # reboot: the position stream will say so too
+                    else:
+                        continue
+                v.attitude_prev = prev
+                v.attitude = AttitudeSample(t, (msg.roll, msg.pitch, msg.yaw),
+                                            (msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+                continue
+            # LOCAL_POSITION_NED
+            last = v.last_sample_t
+            if last is not None and t <= last:
+                if last - t > 0.5:
+                    self._reboot(v, t, last)
+                else:
+                    v.out_of_order += 1
+                    continue
+            v.last_sample_t = t
+            v.samples += 1
+            v.rate.add(t)
+            v.clock.update(t, wall)
+            if v.ref is not None and v.ref_t is None:
+                v.ref_t = t  # a setpoint that came before the vehicle clock was known
+            self.dispatch("state", v, msg, wall)
+            if sysid in pending:
+                v.skipped += 1
+            pending[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,
+                                    v.ref, v.ref_t)
+
+    def _reboot(self, v: VehicleState, t: float, last: float) -> None:
+        v.reboots += 1
+        v.clock.reset()
+        v.rate.reset()
+        v.attitude_rate.reset()
+        v.attitude = None
+        v.attitude_prev = None
+        v.ref_t = None  # the old stamps are on the old clock
+        v.requested_at = None
+        self._waiting.pop(v.sysid, None)
+        self._wait_deadline.pop(v.sysid, None)
+        self.event("reboot", f"mavguard: vehicle rebooted (time_boot {last:.1f} -> {t:.1f} s)",
+                   "warning", v, statustext=True)
+
+
+def _json_default(o):
+    tolist = getattr(o, "tolist", None)
+    if tolist is not None:
+        return tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _nan_to_none(o):
+    if isinstance(o, float):
+        return o if o == o and o not in (float("inf"), float("-inf")) else None
+    if isinstance(o, dict):
+        return {k: _nan_to_none(x) for k, x in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_nan_to_none(x) for x in o]
+    if hasattr(o, "tolist"):
+        return _nan_to_none(o.tolist())
+    return o

@@ -1,0 +1,328 @@
+"""The forwarding loop: the product's heartbeat.
+
+One thread owns both sockets and does, per datagram, only this::
+
+    GCS -> vehicle:  split, for a setpoint ask the compensate stage (a look-up unless
+                     compensating), send (the original bytes object when nothing was
+                     replaced), queue what the stages need
+    vehicle -> GCS:  send first, then split and queue what the stages need
+
+Everything else -- decoding, the estimator, alerts, recording, status -- runs in the
+*stages* (``guard.py``), off the hot path.  Two ways to run them (``pipeline``):
+
+* ``"thread"`` (default): a worker thread takes the queued entries in batches
+  (``queue.SimpleQueue``, never more than ``max_queue`` waiting: beyond that entries
+  are dropped, counted, and the vehicles go fail-open).  The forwarding thread blocks
+  in ``poll`` with the GIL released, so a datagram that arrives while the estimator
+  runs waits only for the interpreter's switch interval, which is lowered to
+  ``switch_interval`` (default 200 us) for this process.
+* ``"inline"``: the stages run in the forwarding thread, after every datagram that was
+  waiting has been forwarded.  A datagram that arrives during an estimator step
+  (~0.2-0.3 ms) waits for it to finish.
+
+docs/proxy.md has the measurements behind the default.  Frames the stages originate
+(STATUSTEXT, rate requests) are put in ``guard.outbox`` and sent by this loop, so
+only this thread touches the sockets.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import select
+import sys
+import threading
+import time
+from typing import Optional
+
+from mavguard.protocol import Frame, join, split
+
+from .guard import GCS, GCS_INTEREST, VEHICLE, VEHICLE_INTEREST, Guard
+
+__all__ = ["Forwarder", "StopFlag", "PIPELINES"]
+
+PIPELINES = ("thread", "inline")
+_MSG_SETPOINT = 84
+_MSG_LPN = 32
+_STOP = object()
+
+
+class StopFlag:
+    """Set from a signal handler or another thread; the loop ends within one poll."""
+
+    def __init__(self):
+        self.reason: Optional[str] = None
+
+    def set(self, reason: str) -> None:
+        if self.reason is None:
+            self.reason = reason
+
+    def __bool__(self) -> bool:
+        return self.reason is not None
+
+
+class Forwarder:
+    def __init__(self, gcs, vehicle, guard: Guard, compensate=None, *, pipeline: str = "thread",
+                 recording: bool = False, max_queue: int = 20000, switch_interval: float = 2e-4,
+                 tick_interval: float = 0.1, batch: int = 64):
+        if pipeline not in PIPELINES:
+            raise ValueError(f"pipeline must be one of {PIPELINES}")
+        self.gcs = gcs
+        self.vehicle = vehicle
+        self.guard = guard
+        self.compensate = compensate
+        self.pipeline = pipeline
+        self.recording = recording
+        self.max_queue = max_queue
+        self.switch_interval = switch_interval
+        self.tick_interval = tick_interval
+        self.batch = batch
+        self.frames_gcs = 0
+        self.frames_vehicle = 0
+        self.datagrams_gcs = 0
+        self.datagrams_vehicle = 0
+        self.garbage_bytes = 0
+        self.rewritten = 0
+        self.sent_guard_vehicle = 0
+        self.sent_guard_gcs = 0
+        self.entries_dropped = 0
+        self._inline: list = []
+        self._q: "queue.SimpleQueue" = queue.SimpleQueue()
+        self._worker: Optional[threading.Thread] = None
+        self._worker_error: Optional[BaseException] = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._woken = False
+        guard.wake = self._wake
+        guard.link_stats = self.stats
+
+    # -- helpers --------------------------------------------------------------------
+    def _wake(self) -> None:
+        if not self._woken:
+            self._woken = True
+            try:
+                os.write(self._wake_w, b"\0")
+            except (BlockingIOError, OSError):
+                pass
+
+    def stats(self) -> dict:
+        return {"frames_gcs_to_vehicle": self.frames_gcs, "frames_vehicle_to_gcs": self.frames_vehicle,
+                "datagrams_gcs_to_vehicle": self.datagrams_gcs,
+                "datagrams_vehicle_to_gcs": self.datagrams_vehicle,
+                "setpoints_rewritten": self.rewritten, "garbage_bytes": self.garbage_bytes,
+                "guard_frames_to_vehicle": self.sent_guard_vehicle, "guard_frames_to_gcs": self.sent_guard_gcs,
+                "entries_dropped": self.entries_dropped,
+                "gcs_link": self.gcs.counters(), "vehicle_link": self.vehicle.counters()}
+
+    def _enqueue(self, entry) -> None:
+        if self.pipeline == "inline":
+            self._inline.append(entry)
+            return
+        q = self._q
+        if q.qsize() >= self.max_queue:
+            self.entries_dropped += 1
+            if not self.guard.overloaded:
+                self.guard.overloaded = True
+                for v in list(self.guard.vehicles.values()):
+                    self.guard.fail_open(v, "stages overloaded: queue full")
+            return
+        q.put(entry)
+
+    # -- the hot path -------------------------------------------------------------------
+    def _from_gcs(self) -> None:
+        now = time.monotonic()
+        t_ns = time.time_ns()
+        transform = self.compensate.transform if self.compensate is not None and self.compensate.enabled else None
+        send = self.vehicle.send
+        recording = self.recording
+        for data, _addr in self.gcs.recv(self.batch):
+            items = split(data)
+            repl = None
+            want = recording
+            n = 0
+            for it in items:
+                if type(it) is Frame:
+                    n += 1
+                    if it.msgid == _MSG_SETPOINT:
+                        want = True
+                        if transform is not None:
+                            new = transform(it, now)
+                            if new is not None:
+                                if repl is None:
+                                    repl = {}
+                                repl[it] = new
+                else:
+                    self.garbage_bytes += it.end - it.offset
+            if repl is None:
+                send(data)
+            else:
+                send(join(items, repl))
+                self.rewritten += len(repl)
+            self.frames_gcs += n
+            self.datagrams_gcs += 1
+            if want:
+                self._enqueue((GCS, t_ns, now, items, repl))
+
+    def _from_vehicle(self) -> None:
+        now = time.monotonic()
+        t_ns = time.time_ns()
+        send = self.gcs.send
+        recording = self.recording
+        interest = VEHICLE_INTEREST
+        for data, _addr in self.vehicle.recv(self.batch):
+            send(data)
+            items = split(data)
+            want = recording
+            n = 0
+            for it in items:
+                if type(it) is Frame:
+                    n += 1
+                    if not want and it.msgid in interest:
+                        want = True
+                else:
+                    self.garbage_bytes += it.end - it.offset
+            self.frames_vehicle += n
+            self.datagrams_vehicle += 1
+            if want:
+                self._enqueue((VEHICLE, t_ns, now, items))
+
+    def _flush_outbox(self) -> None:
+        box = self.guard.outbox
+        while box:
+            direction, data = box.popleft()
+            if direction == VEHICLE:
+                self.vehicle.send(data)
+                self.sent_guard_vehicle += 1
+            else:
+                self.gcs.send(data)
+                self.sent_guard_gcs += 1
+
+    # -- the stages' thread -------------------------------------------------------------
+    def _work(self) -> None:
+        g = self.guard
+        q = self._q
+        next_tick = time.monotonic() + self.tick_interval
+        try:
+            while True:
+                now = time.monotonic()
+                deadline = g.next_deadline()
+                until = next_tick if deadline is None else min(next_tick, deadline)
+                try:
+                    first = q.get(timeout=max(0.0, until - now))
+                except queue.Empty:
+                    first = None
+                batch = []
+                stop = first is _STOP
+                if first is not None and not stop:
+                    batch.append(first)
+                    while len(batch) < 4096:
+                        try:
+                            e = q.get_nowait()
+                        except queue.Empty:
+                            break
+                        if e is _STOP:
+                            stop = True
+                            break
+                        batch.append(e)
+                if batch:
+                    g.process(batch)
+                    if g.overloaded and q.qsize() < self.max_queue // 2:
+                        g.overloaded = False
+                now = time.monotonic()
+                if not batch:
+                    g.idle(now)
+                if now >= next_tick:
+                    next_tick = now + self.tick_interval
+                    g.tick(now)
+                if stop:
+                    return
+        except BaseException as exc:  # the link stays up; the stages are gone: fail-open everything
+            self._worker_error = exc
+            g.overloaded = True
+            g.log({"event": "stages_crashed", "error": repr(exc)})
+
+    # -- the loop ------------------------------------------------------------------------
+    def run(self, stop: StopFlag, duration: Optional[float] = None) -> str:
+        g = self.guard
+        start = time.monotonic()
+        end = None if duration is None else start + duration
+        poller = select.poll()
+        gfd, vfd, wfd = self.gcs.fileno(), self.vehicle.fileno(), self._wake_r
+        for fd in (gfd, vfd, wfd):
+            poller.register(fd, select.POLLIN)
+        inline = self.pipeline == "inline"
+        old_switch = sys.getswitchinterval()
+        if not inline:
+            sys.setswitchinterval(self.switch_interval)
+            self._worker = threading.Thread(target=self._work, name="mavguard-stages", daemon=True)
+            self._worker.start()
+        next_tick = start + self.tick_interval
+        from_gcs, from_vehicle = self._from_gcs, self._from_vehicle
+        try:
+            while not stop:
+                now = time.monotonic()
+                if end is not None and now >= end:
+                    stop.set("duration")
+                    break
+                if inline:
+                    dl = g.next_deadline()
+                    until = next_tick if dl is None else min(next_tick, dl)
+                    timeout = 0 if self._inline else max(0, int((until - now) * 1000) + 1)
+                else:
+                    timeout = 200
+                try:
+                    events = poller.poll(timeout)
+                except InterruptedError:
+                    continue
+                for fd, _ev in events:
+                    if fd == vfd:
+                        from_vehicle()
+                    elif fd == gfd:
+                        from_gcs()
+                    else:
+                        self._woken = False
+                        try:
+                            while os.read(wfd, 4096):
+                                pass
+                        except (BlockingIOError, OSError):
+                            pass
+                if g.outbox:
+                    self._flush_outbox()
+                if inline:
+                    if events and 0 < len(self._inline) < 256:
+                        continue  # more may be waiting: forward it before the stages run
+                    now = time.monotonic()
+                    if self._inline:
+                        batch, self._inline = self._inline, []
+                        g.process(batch)
+                    else:
+                        g.idle(now)
+                    if now >= next_tick:
+                        next_tick = now + self.tick_interval
+                        g.tick(now)
+                    if g.outbox:
+                        self._flush_outbox()
+        finally:
+            self._shutdown(inline)
+            sys.setswitchinterval(old_switch)
+        return stop.reason or "stopped"
+
+    def _shutdown(self, inline: bool) -> None:
+        g = self.guard
+        if inline:
+            if self._inline:
+                batch, self._inline = self._inline, []
+                g.process(batch)
+        elif self._worker is not None:
+            self._q.put(_STOP)
+            self._worker.join(timeout=10.0)
+        if g.outbox:
+            self._flush_outbox()
+
+    def close(self) -> None:
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass

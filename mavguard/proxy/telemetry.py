@@ -1,0 +1,117 @@
+"""Telemetry rate: ask the vehicle for what the estimator needs, check what it gets.
+
+The estimator needs LOCAL_POSITION_NED (and ATTITUDE, with ``telemetry.use_attitude``)
+at ``telemetry.rate`` (default 50 Hz) of vehicle time.  On the first HEARTBEAT of a
+vehicle (and after a reboot) this stage asks for it, the way the autopilot
+understands:
+
+* PX4 (and any autopilot that is not ArduPilot): MAV_CMD_SET_MESSAGE_INTERVAL (511)
+  per message, interval 1e6 / rate us;
+* ArduPilot: REQUEST_DATA_STREAM for the groups holding them (POSITION for
+  LOCAL_POSITION_NED, EXTRA1 for ATTITUDE), at the rate rounded to an integer Hz.
+
+Then it measures the rate it actually gets (samples per vehicle second over the
+last 2 vehicle seconds, as the guard receives them, so drops on the link count).
+Below 90 % of the target it asks again (at most every 2 wall seconds, after giving
+the vehicle 1 wall second to react); below ``warn_fraction`` of the target (default
+50 %) it warns -- STATUSTEXT and log, at most every 10 wall seconds: the noise
+thresholds and the estimator's intensities assume the configured rate, and at a
+few Hz the attitude lag can no longer be followed.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from mavguard.protocol import request_data_stream, set_message_interval
+
+from .guard import VEHICLE
+from .vehicle import AUTOPILOT_ARDUPILOT, VehicleState
+
+__all__ = ["TelemetryStage", "MSG_LOCAL_POSITION_NED", "MSG_ATTITUDE"]
+
+MSG_LOCAL_POSITION_NED = 32
+MSG_ATTITUDE = 30
+STREAM_POSITION = 6
+STREAM_EXTRA1 = 10
+MAV_RESULT_ACCEPTED = 0
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+
+
+class TelemetryStage:
+    def __init__(self, rate: float, use_attitude: bool = True, request: bool = True,
+                 warn_fraction: float = 0.5, retry_interval: float = 2.0, settle: float = 1.0,
+                 warn_interval: float = 10.0):
+        self.rate = float(rate)
+        self.use_attitude = use_attitude
+        self.request = request
+        self.warn_fraction = warn_fraction
+        self.retry_interval = retry_interval
+        self.settle = settle
+        self.warn_interval = warn_interval
+        self.guard = None
+
+    def attach(self, guard) -> None:
+        self.guard = guard
+
+    def messages(self) -> list[int]:
+        return [MSG_LOCAL_POSITION_NED] + ([MSG_ATTITUDE] if self.use_attitude else [])
+
+    def _ask(self, v: VehicleState, now: float, why: str) -> None:
+        g = self.guard
+        comp = v.compid if v.compid is not None else 1
+        if v.autopilot == AUTOPILOT_ARDUPILOT:
+            hz = max(1, int(round(self.rate)))
+            streams = [STREAM_POSITION] + ([STREAM_EXTRA1] if self.use_attitude else [])
+            for sid in streams:
+                g.send(VEHICLE, request_data_stream(v.sysid, comp, sid, hz, True))
+            how = f"REQUEST_DATA_STREAM {streams} at {hz} Hz"
+        else:
+            iv = int(round(1e6 / self.rate))
+            for mid in self.messages():
+                g.send(VEHICLE, set_message_interval(v.sysid, comp, mid, iv))
+            how = f"SET_MESSAGE_INTERVAL {self.messages()} every {iv} us"
+        v.requested_at = now
+        v.requests += 1
+        g.log({"event": "rate_request", "sysid": v.sysid, "autopilot": v.name, "why": why, "how": how,
+               "requests": v.requests})
+
+    def heartbeat(self, v: VehicleState, msg, wall: float) -> None:
+        if self.request and v.requested_at is None:
+            self._ask(v, wall, "first heartbeat" if v.requests == 0 else "after reboot")
+
+    def command_ack(self, v: VehicleState, msg, wall: float) -> None:
+        if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != MAV_RESULT_ACCEPTED:
+            self.guard.event("rate_refused", f"mavguard: rate request refused (result {msg.result})",
+                             "warning", v, statustext=True, result=msg.result)
+
+    def measured(self, v: VehicleState) -> Optional[float]:
+        r = v.rate.rate()
+        if r is not None and self.use_attitude:
+            ra = v.attitude_rate.rate()
+            if ra is not None:
+                r = min(r, ra)
+        return r
+
+    def tick(self, now: float) -> None:
+        g = self.guard
+        for v in list(g.vehicles.values()):
+            if v.autopilot is None:
+                continue
+            if v.requested_at is None:
+                if self.request:
+                    self._ask(v, now, "no request yet")
+                continue
+            r = self.measured(v)
+            since = now - v.requested_at
+            if since < self.settle:
+                continue
+            low = r is None or r < 0.9 * self.rate
+            if self.request and low and since >= self.retry_interval:
+                self._ask(v, now, "no telemetry" if r is None else f"rate {r:.1f} Hz")
+            if r is not None and r < self.warn_fraction * self.rate:
+                if now - v.rate_warned_at >= self.warn_interval:
+                    v.rate_warned_at = now
+                    g.event("rate_low", f"mavguard: telemetry {r:.0f} Hz < {self.warn_fraction * self.rate:.0f}"
+                            f" Hz: detection unreliable", "warning", v, statustext=True, rate_hz=r,
+                            target_hz=self.rate)

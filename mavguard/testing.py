@@ -1,0 +1,480 @@
+"""Start the guard, the mock vehicle and the attacker on free loopback ports, for tests.
+
+Process helpers (no pytest needed)::
+
+    from mavguard.testing import start_stack, fly_scenario
+
+    with start_stack(scenario="paper-bias", speed=5, mode="compensate", work_dir=tmp) as stack:
+        result = fly_scenario(stack)           # the scripted GCS flies the circle
+    print(result["metrics"]["mae_p"], result["flags"])
+
+``start_stack`` starts, on ``127.0.0.1`` with ephemeral ports, the guard
+(``mavguard proxy``), the in-path attacker (``sitl-mock attacker``, unless
+``attack=None`` and no scenario) and the mock vehicle (``sitl-mock vehicle``), wired
+
+    your GCS --> guard.client_url --> guard --> attacker --> vehicle
+
+The vehicle is started *last* (the guard and the attacker listen on their vehicle
+side and learn it when it first sends), so the vehicle clock starts at 0 when the
+rest is ready and a scenario's schedule holds whatever the start-up time.  Scenario
+times are the paper's: the GCS flies the circle from vehicle time ``t0`` on
+(``gcs.LeadIn``), so the attack and AUD schedules are moved by ``t0`` (a shifted copy
+of the scenario file in ``work_dir``).  ``start_guard`` alone wraps any vehicle URL.
+
+Handles: ``GuardProcess`` (``.ready``, ``.client_url`` / ``.mavsdk_url`` for a GCS,
+``.stop()`` -> the guard's summary line), ``Stack`` (``.guard``, ``.attacker``,
+``.vehicle``, ``.lead_in``, ``.onset``, ``.stop()``).  Every process is stopped by pid
+(SIGTERM, SIGKILL after 10 s) when the block or the fixture ends, pass or fail.
+
+Pytest fixtures (import them into a test module or a conftest.py)::
+
+    from mavguard.testing import mavguard_stack, mavguard_proxy
+
+    def test_guard(mavguard_stack, tmp_path):
+        stack = mavguard_stack(scenario="paper-bias", speed=5, mode="compensate", work_dir=tmp_path)
+        result = fly_scenario(stack)
+        assert result["detection"]["delay"] < 1.0
+
+``mavguard_stack(**start_stack kwargs)`` and ``mavguard_proxy(vehicle_url, **start_guard
+kwargs)`` are factories; everything they started is stopped at teardown.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import tomllib
+from pathlib import Path
+from typing import Optional, Sequence, Union
+
+from sitl_mock.testing import (
+    DEFAULT_DURATION,
+    SitlProcess,
+    SitlProcessError,
+    start_attacker,
+    start_vehicle,
+)
+
+__all__ = [
+    "GuardProcess", "Stack", "SitlProcessError", "guard_argv", "start_guard", "start_stack",
+    "fly_scenario", "shifted_scenario", "guard_config_for", "toml_dumps", "flag_sequence",
+    "DEFAULT_RAMP", "default_t0",
+]
+
+DEFAULT_RAMP = 2.0  # vehicle seconds of smooth lead-in onto the circle
+_MAIN = "import sys; from mavguard.cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+def default_t0(speed: float) -> float:
+    """Vehicle time at which the circle starts: the lead-in plus ~0.6 wall s to take OFFBOARD."""
+    return round(DEFAULT_RAMP + max(1.0, 0.6 * speed), 3)
+
+
+# --------------------------------------------------------------------------------------
+# the guard as a process
+# --------------------------------------------------------------------------------------
+
+class GuardProcess(SitlProcess):
+    program = "mavguard proxy"
+
+    @property
+    def gcs_url(self) -> str:
+        return self.ready["gcs"]
+
+    @property
+    def vehicle_url(self) -> str:
+        return self.ready["vehicle"]
+
+    @property
+    def port(self) -> int:
+        return int(self.gcs_url.rsplit(":", 1)[1])
+
+    @property
+    def vehicle_port(self) -> int:
+        return int(self.vehicle_url.rsplit(":", 1)[1])
+
+    @property
+    def client_url(self) -> str:
+        """Where a GCS sends to reach the vehicle through the guard (pymavlink form)."""
+        return f"udpout:127.0.0.1:{self.port}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpout://127.0.0.1:{self.port}"
+
+
+def guard_argv(vehicle: str, *, gcs: str = "udpin:127.0.0.1:0", mode: str = "monitor",
+               config: Optional[Union[str, Path]] = None, gains: Optional[Union[str, Path]] = None,
+               record: Optional[Union[str, Path]] = None, tlog: Optional[Union[str, Path]] = None,
+               signing_key: Optional[str] = None, delivery: Optional[str] = None,
+               duration: Optional[float] = DEFAULT_DURATION, status_interval: float = 1.0,
+               extra_args: Sequence[str] = ()) -> list[str]:
+    argv = [sys.executable, "-c", _MAIN, "proxy", "--gcs", gcs, "--vehicle", vehicle, "--mode", mode,
+            "--status-interval", repr(float(status_interval))]
+    for flag, val in (("--config", config), ("--gains", gains), ("--record", record), ("--tlog", tlog),
+                      ("--signing-key", signing_key), ("--delivery", delivery)):
+        if val is not None:
+            argv += [flag, str(val)]
+    if duration is not None:
+        argv += ["--duration", repr(float(duration))]
+    return argv + list(extra_args)
+
+
+def start_guard(vehicle: str, *, ready_timeout: float = 30.0, **kwargs) -> GuardProcess:
+    """Start ``mavguard proxy`` towards ``vehicle`` (a URL); returns once it is ready.
+
+    Keyword arguments: gcs (default ``udpin:127.0.0.1:0``), mode, config, gains, record,
+    tlog, signing_key (hex), delivery, duration (wall s), status_interval, extra_args.
+    """
+    return GuardProcess(guard_argv(vehicle, **kwargs), ready_timeout)
+
+
+# --------------------------------------------------------------------------------------
+# scenario files
+# --------------------------------------------------------------------------------------
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if hasattr(v, "tolist"):
+        return _toml_value(v.tolist())
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def toml_dumps(doc: dict) -> str:
+    """A small TOML writer for configuration-shaped documents (tables, arrays of tables)."""
+    lines, tables, arrays = [], [], []
+    for k, v in doc.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    for k, t in tables:
+        lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in t.items() if vv is not None]
+    for k, arr in arrays:
+        for t in arr:
+            lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in t.items() if vv is not None]
+    return "\n".join(lines) + "\n"
+
+
+def shifted_scenario(name: str, t0: float, out_dir: Union[str, Path]) -> Path:
+    """A copy of scenario ``name`` with its attack and AUD schedule moved by ``t0`` seconds."""
+    from sitl_mock.scenario import find_scenario
+
+    src = find_scenario(name)
+    doc = tomllib.loads(src.read_text())
+    doc = copy.deepcopy(doc)
+    doc["name"] = f"{doc.get('name', src.stem)}+{t0:g}s"
+    doc["description"] = f"{doc.get('description', '')} (schedule moved by {t0:g} s)"
+    doc["duration"] = float(doc.get("duration", 30.0)) + t0
+    at = doc.get("attack")
+    if at and at.get("kind", "none") != "none":
+        at["onset"] = float(at.get("onset", 5.0)) + t0
+        if "until" in at:
+            at["until"] = float(at["until"]) + t0
+    for w in doc.get("disturbance", []):
+        w["start"] = float(w["start"]) + t0
+        if "end" in w:
+            w["end"] = float(w["end"]) + t0
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    out = Path(out_dir) / f"{src.stem}-t0-{t0:g}.toml"
+    out.write_text(toml_dumps(doc))
+    return out
+
+
+def guard_config_for(scenario_name: str, out_dir: Union[str, Path], base: Optional[str] = None,
+                     **sections) -> Optional[Path]:
+    """A guard config for a scenario: the shipped one, plus what the paper assumes known
+    (a harmonic attack's frequency, Eq. 9's W), plus ``sections`` ({"telemetry": {...}}).
+    None when the shipped config needs no change."""
+    from sitl_mock.scenario import load_scenario
+
+    from mavguard import paths
+    from mavguard.config import GuardConfig
+    from mavguard.sim import harmonic_omega
+
+    path = base or (str(paths.shipped(paths.DEFAULT_GUARD)) if paths.shipped(paths.DEFAULT_GUARD) else None)
+    cfg = GuardConfig.load(path)
+    sc = load_scenario(scenario_name)
+    w = harmonic_omega(sc)
+    changed = False
+    if w > 0 and cfg.estimator.kind == "lagaware" and cfg.estimator.attack_omega == 0.0:
+        cfg = cfg.updated("estimator", attack_omega=w)
+        changed = True
+    for sec, vals in sections.items():
+        cfg = cfg.updated(sec, **vals)
+        changed = True
+    if not changed and base is None:
+        return None
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    out = Path(out_dir) / f"guard-{Path(sc.source).stem}.toml"
+    out.write_text("# written by mavguard.testing.guard_config_for\n" + toml_dumps(cfg.to_dict()))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# the stack
+# --------------------------------------------------------------------------------------
+
+class Stack:
+    """guard + attacker + vehicle, started by ``start_stack``; ``stop()`` stops all three."""
+
+    def __init__(self):
+        self.guard: Optional[GuardProcess] = None
+        self.attacker = None
+        self.vehicle = None
+        self.scenario = None  # sitl_mock Scenario (unshifted: the paper's times)
+        self.scenario_file: Optional[Path] = None
+        self.lead_in = None
+        self.t0 = 0.0
+        self.speed = 1.0
+        self.mode = "monitor"
+        self.autopilot = "px4"
+        self.attack_log: Optional[Path] = None
+        self.record: Optional[Path] = None
+        self.tlog: Optional[Path] = None
+        self.final: dict = {}
+
+    @property
+    def gcs_url(self) -> str:
+        return self.guard.client_url
+
+    @property
+    def mavsdk_url(self) -> str:
+        return self.guard.mavsdk_url
+
+    @property
+    def onset(self) -> Optional[float]:
+        """Vehicle time of the attack onset (None: no attack)."""
+        from sitl_mock.attacks import NoAttack
+
+        if self.scenario is None or isinstance(self.scenario.attack, NoAttack):
+            return None
+        return self.scenario.attack.onset + self.t0
+
+    @property
+    def marks(self) -> list:
+        """Vehicle times of the scenario's events (attack onset, AUD starts)."""
+        if self.scenario is None:
+            return []
+        ev = [w.start + self.t0 for w in self.scenario.disturbances.windows]
+        if self.onset is not None:
+            ev.append(self.onset)
+        return sorted(ev)
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + (self.scenario.duration if self.scenario is not None else 30.0)
+
+    def processes(self) -> list:
+        return [p for p in (self.guard, self.attacker, self.vehicle) if p is not None]
+
+    def stop(self) -> dict:
+        """Stop vehicle, attacker, guard (that order); the guard's summary is ``final["guard"]``."""
+        for name, p in (("vehicle", self.vehicle), ("attacker", self.attacker), ("guard", self.guard)):
+            if p is not None and name not in self.final:
+                self.final[name] = p.stop()
+        return self.final
+
+    def kill(self) -> None:
+        for p in self.processes():
+            p.kill()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4", speed: float = 5.0,
+                mode: str = "monitor", attacker: bool = True, attack: Optional[dict] = None,
+                work_dir: Union[str, Path] = ".", t0: Optional[float] = None, ramp: float = DEFAULT_RAMP,
+                record: Optional[Union[str, Path]] = None, tlog: Optional[Union[str, Path]] = None,
+                config: Optional[Union[str, Path]] = None, signing_key: Optional[str] = None,
+                delivery: Optional[str] = None, guard_args: Sequence[str] = (),
+                vehicle_kwargs: Optional[dict] = None, attacker_kwargs: Optional[dict] = None,
+                guard: bool = True) -> Stack:
+    """Start guard, attacker and vehicle for ``scenario`` (see the module docstring).
+
+    ``attack`` replaces the scenario's attack (a dict as in a scenario's [attack] table,
+    times in the paper's frame, i.e. before the ``t0`` shift); ``attacker=False`` wires
+    the guard straight to the vehicle; ``guard=False`` leaves the guard out (the GCS
+    then talks to the attacker: ``stack.gcs_url`` is the attacker's upstream).
+    """
+    from sitl_mock.scenario import load_scenario
+
+    from .gcs import LeadIn
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    st = Stack()
+    st.speed, st.mode, st.autopilot = float(speed), mode, autopilot
+    st.t0 = default_t0(speed) if t0 is None else float(t0)
+    if scenario is not None:
+        st.scenario = load_scenario(scenario)
+        st.scenario_file = shifted_scenario(scenario, st.t0, work)
+        st.lead_in = LeadIn(st.scenario.trajectory, st.t0, ramp)
+        if config is None:
+            config = guard_config_for(scenario, work)
+    try:
+        vkw = dict(vehicle_kwargs or {})
+        akw = dict(attacker_kwargs or {})
+        if guard:
+            st.record = Path(record) if record else None
+            st.tlog = Path(tlog) if tlog else None
+            st.guard = start_guard("udpin:127.0.0.1:0", mode=mode, config=config, record=record, tlog=tlog,
+                                   signing_key=signing_key, delivery=delivery, extra_args=guard_args)
+            upstream = f"udpout:127.0.0.1:{st.guard.vehicle_port}"
+        else:
+            upstream = "udpin:127.0.0.1:0"
+        downstream_url = None
+        if attacker:
+            if attack is not None:
+                a = dict(attack)
+                if a.get("kind", "none") != "none":
+                    a["onset"] = float(a.get("onset", 5.0)) + st.t0
+                    if "until" in a:
+                        a["until"] = float(a["until"]) + st.t0
+                akw.setdefault("attack", a)
+            elif st.scenario_file is not None:
+                akw.setdefault("scenario", str(st.scenario_file))
+            st.attack_log = Path(akw.setdefault("log", work / "attack.jsonl"))
+            akw.setdefault("speed_hint", speed)
+            st.attacker = start_attacker("udpin:127.0.0.1:0", upstream=upstream, **akw)
+            downstream_url = f"udpout:127.0.0.1:{int(st.attacker.ready['downstream'].rsplit(':', 1)[1])}"
+        elif guard:
+            downstream_url = f"udpout:127.0.0.1:{st.guard.vehicle_port}"
+        if st.scenario_file is not None:
+            vkw.setdefault("scenario", str(st.scenario_file))
+        if st.lead_in is not None:
+            vkw.setdefault("airborne", True)
+            vkw.setdefault("initial_position", st.lead_in.start_position)
+        if signing_key is not None:
+            vkw.setdefault("signing_key", signing_key)
+        if downstream_url is None:
+            st.vehicle = start_vehicle(autopilot, speed=speed, **vkw)
+        else:
+            st.vehicle = start_vehicle(autopilot, speed=speed, link=downstream_url, **vkw)
+    except BaseException:
+        st.stop()
+        raise
+    if not guard:
+        st.guard = None
+    return st
+
+
+def flag_sequence(flags: list) -> list:
+    """The distinct successive flag values of a transition list (compensated sub-states merged)."""
+    out = []
+    for f in flags:
+        if not out or out[-1] != f["flag"]:
+            out.append(f["flag"])
+    return out
+
+
+def fly_scenario(stack: Stack, *, stop_after: bool = True, stop=None, gcs_kwargs: Optional[dict] = None) -> dict:
+    """Fly ``stack``'s scenario with the scripted GCS; stop the stack; return the results.
+
+    Result keys: ``flags`` (the guard's transitions, vehicle time ``t`` and paper time
+    ``tau``), ``sequence`` (distinct flags), ``detection`` (onset, first attack flag,
+    delay, false flags before the first scheduled event), ``metrics`` (Upsilon_p,
+    Gamma_p from onset on the telemetry, per phase), ``statustext`` (what the GCS got),
+    ``guard`` (its summary line), ``gcs`` (the flight log summary), ``log`` (FlightLog).
+    """
+    from .gcs import ScriptedGcs
+
+    if stack.lead_in is None:
+        raise ValueError("the stack has no scenario to fly")
+    gkw = {"speed_hint": stack.speed, **(gcs_kwargs or {})}
+    with ScriptedGcs(stack.gcs_url, **gkw) as gcs:
+        log = gcs.fly(stack.lead_in.at, stack.t_end, stop=stop)
+    final = stack.stop() if stop_after else {}
+    return flight_result(stack, log, final.get("guard"))
+
+
+def flight_result(stack: Stack, log, guard_summary: Optional[dict]) -> dict:
+    from .gcs import tracking_metrics
+
+    lead = stack.lead_in
+    flags = []
+    if guard_summary:
+        flags = [dict(f, tau=round(f["t"] - stack.t0, 4)) for f in guard_summary.get("flags", [])]
+    onset = stack.onset
+    first_event = min(stack.marks, default=math.inf)
+    first_attack = next((f["t"] for f in flags if f["flag"] in (1, 3) and onset is not None
+                         and f["t"] >= onset), None)
+    false_flags = [f for f in flags if f["flag"] != 0 and f["t"] < first_event]
+    start = onset if onset is not None else stack.t0
+    metrics = tracking_metrics(log.samples, lambda t: lead.at(t)[0], start, stack.t_end,
+                               [m for m in stack.marks if m > start])
+    return {
+        "scenario": None if stack.scenario is None else stack.scenario.name,
+        "mode": stack.mode, "speed": stack.speed, "t0": stack.t0, "autopilot": stack.autopilot,
+        "onset": onset, "marks": stack.marks,
+        "flags": flags, "sequence": flag_sequence(flags),
+        "detection": {"onset": onset, "first_attack_flag": first_attack,
+                      "delay": None if first_attack is None or onset is None else first_attack - onset,
+                      "false_flags_before_first_event": len(false_flags)},
+        "metrics": metrics,
+        "statustext": [list(s) for s in log.statustext],
+        "gcs": log.as_dict(), "guard": guard_summary, "log": log,
+    }
+
+
+# --------------------------------------------------------------------------------------
+# pytest fixtures
+# --------------------------------------------------------------------------------------
+
+try:
+    import pytest
+except ImportError:  # the helpers work without pytest
+    pytest = None
+
+if pytest is not None:
+
+    @pytest.fixture
+    def mavguard_stack():
+        """Factory: ``mavguard_stack(**start_stack kwargs) -> Stack``; stopped at teardown."""
+        started: list[Stack] = []
+
+        def factory(**kwargs) -> Stack:
+            st = start_stack(**kwargs)
+            started.append(st)
+            return st
+
+        yield factory
+        for st in reversed(started):
+            st.stop()
+
+    @pytest.fixture
+    def mavguard_proxy():
+        """Factory: ``mavguard_proxy(vehicle_url, **start_guard kwargs) -> GuardProcess``."""
+        started: list[GuardProcess] = []
+
+        def factory(vehicle: str, **kwargs) -> GuardProcess:
+            proc = start_guard(vehicle, **kwargs)
+            started.append(proc)
+            return proc
+
+        yield factory
+        for proc in reversed(started):
+            proc.stop()
