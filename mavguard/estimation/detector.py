@@ -62,6 +62,31 @@ class Persistent:
         self.state = False
         self._since = 0.0
 
+    def run(self, dt: float, evidence) -> list:
+        """``update`` for a sequence of evidence sampled every ``dt``: the states after
+        each sample.  Works through the runs of equal evidence, not sample by sample."""
+        out = []
+        n = len(evidence)
+        k = 0
+        while k < n:
+            e = bool(evidence[k])
+            j = k
+            while j < n and bool(evidence[j]) == e:
+                j += 1
+            if e == self.state:
+                self._since = 0.0
+                out.extend([self.state] * (j - k))
+            else:
+                need = self.t_on if e else self.t_off
+                for _ in range(k, j):
+                    self._since += dt
+                    if self._since >= need - 1e-9:
+                        self.state = e
+                        self._since = 0.0
+                    out.append(self.state)
+            k = j
+        return out
+
     def update(self, dt: float, evidence: bool) -> bool:
         if evidence == self.state:
             self._since = 0.0
@@ -127,6 +152,36 @@ class Detector:
         """Past the warm-up: verdicts (and compensation) may start."""
         return self.elapsed >= self.cfg.warmup - 1e-9
 
+    def update_many(self, dt: float, e_p, x_tilde, r) -> list:
+        """``update`` for N samples every ``dt`` seconds while not compensating (the
+        engine's linear path): the flags after each sample.  Requires ``armed``."""
+        import numpy as np
+
+        c = self.cfg
+        n = len(r)
+        k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
+        a = 1.0 - k
+        ep = _ema(np.asarray(e_p, dtype=float), np.array(self._ep), a, k)
+        xt = _ema(np.asarray(x_tilde, dtype=float)[:, :3], np.array(self._xt), a, k)
+        ep_n = np.sqrt((ep * ep).sum(axis=1))
+        xt_n = np.sqrt((xt * xt).sum(axis=1))
+        th = self.thresholds
+        ev = np.asarray(r) > th["r"]
+        att = self._attack.run(dt, ev)
+        uio = self._uio.run(dt, xt_n > th["eps_x"])
+        track = self._track.run(dt, ep_n > th["eps"])
+        flags = [(AUD_AND_ATTACK if u else ATTACK) if at else (AUD if (u or tr) else SAFE)
+                 for at, u, tr in zip(att, uio, track)]
+        self.elapsed += dt * n
+        self._ep, self._xt = ep[-1].tolist(), xt[-1].tolist()
+        self.ep_f, self.xt_f = float(ep_n[-1]), float(xt_n[-1])
+        self.evidence = bool(ev[-1])
+        self.attack = att[-1]
+        self.aud = uio[-1] or (track[-1] and not self.attack)
+        self.flag = flags[-1]
+        self.compensated = False
+        return flags
+
     def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool) -> int:
         c = self.cfg
         self.elapsed += dt
@@ -151,3 +206,26 @@ class Detector:
             self.flag = AUD if self.aud else SAFE
         self.compensated = bool(self.attack and compensating and self.ep_f <= th["eps"])
         return self.flag
+
+
+def _ema(x, y0, a: float, k: float, block: int = 64):
+    """y_k = a y_k-1 + k x_k for the rows of x, from y0: closed form within blocks
+    (y_k = a^k (y0 + sum_j k a^-j x_j)), blocks short enough that a^-block stays finite."""
+    import numpy as np
+
+    n = x.shape[0]
+    out = np.empty_like(x)
+    y = y0
+    step = block if a <= 0 or -math.log(a) * block < 600 else max(1, int(600 / -math.log(a)))
+    for s in range(0, n, step):
+        xs = x[s:s + step]
+        m = xs.shape[0]
+        if a <= 0:
+            out[s:s + m] = k * xs
+            y = out[s + m - 1]
+            continue
+        j = np.arange(1, m + 1, dtype=float)[:, None]
+        inv = a ** -j
+        out[s:s + m] = a ** j * (y + np.cumsum(k * xs * inv, axis=0))
+        y = out[s + m - 1]
+    return out

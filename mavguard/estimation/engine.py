@@ -50,7 +50,7 @@ import numpy as np
 
 from .detector import Detector, DetectorConfig
 from .interval import IntervalObserver
-from .lagaware import AxisModel, LagAwareDesign, attitude_accel
+from .lagaware import AxisModel, LagAwareDesign, attitude_accel, attitude_accel_many
 from .linalg import expm
 from .model import B, Envelope, Reference, VehicleModel, lag_model
 from .rao import RAO
@@ -296,8 +296,7 @@ class Engine:
         self.restarts += 1
 
     def _initial_state(self, x, u_fwd, u_0) -> None:
-        X = self.X
-        X[:] = 0.0
+        X = self.X = np.zeros(self.sys.n)  # a new array: earlier outputs hold views of the old one
         X[self.s_uio] = self.uio.R @ x
         X[self.s_up] = x + self.n_bar + self.interval.init_margin  # Eq. 26, C = I
         X[self.s_lo] = x - self.n_bar - self.interval.init_margin
@@ -332,6 +331,7 @@ class Engine:
         X = self.X
         if self.t is None:
             self._initial_state(x, u_fwd, u_0)
+            X = self.X
             dt = 0.0
         else:
             dt = t - self.t
@@ -370,6 +370,249 @@ class Engine:
         return out
 
     _was_comp = False
+
+    # -- many samples at once (replay) ----------------------------------------------
+    def run(self, samples) -> list:
+        """``step`` for each (t, p, v, ref, attitude) in ``samples``, in order; the same
+        results to floating-point round-off, much faster on long logs.
+
+        Where nothing nonlinear can happen -- not compensating, the envelope not
+        clipping, a constant step length -- the chain is one linear time-invariant
+        recursion driven by known inputs, so a run of such samples is computed with
+        their inputs, commands and outputs as arrays and one matrix product per
+        sample.  The first sample at which compensation would engage, the envelope
+        would clip, the step length changes or the chain restarts goes through
+        ``step`` as usual, from the exact state before it.
+        """
+        samples = list(samples)
+        out: list = []
+        i, n = 0, len(samples)
+        hold = 0  # after a linear run ends early, go sample by sample for a while
+        while i < n:
+            j = i
+            if hold <= 0 and self._fast_ok():
+                j = self._fast(samples, i, out)
+                if j - i < self.FAST_MAX and j < n:
+                    hold = self.FAST_MIN  # it stopped at something nonlinear
+            if j == i:
+                out.append(self.step(*samples[i]))
+                j = i + 1
+                hold -= 1
+            i = j
+        return out
+
+    FAST_MIN, FAST_MAX = 8, 256
+
+    def _fast_ok(self) -> bool:
+        return (self.t is not None and not self.compensating and not self._was_comp
+                and self._w is not None)
+
+    def _fast(self, samples, i0: int, out: list) -> int:
+        """Process a run of samples from ``i0`` on the linear path; return the next index."""
+        cfg, det = self.cfg, self.detector
+        t_prev = self.t
+        first = samples[i0]
+        dt = first[0] - t_prev
+        if not 0 < dt <= cfg.max_gap:
+            return i0
+        key = int(round(dt * 1e6))
+        has_att = first[4] is not None
+        m = 0
+        t_last = t_prev
+        for t, _, _, _, att in samples[i0:i0 + self.FAST_MAX]:
+            if int(round((t - t_last) * 1e6)) != key or (att is not None) != has_att:
+                break
+            t_last = t
+            m += 1
+        if m < self.FAST_MIN:
+            return i0
+        run = samples[i0:i0 + m]
+        T = np.fromiter((s[0] for s in run), float, m)
+        Xm = np.empty((m, 6))
+        for k, s in enumerate(run):
+            Xm[k, :3] = s[1]
+            Xm[k, 3:] = s[2]
+        if not np.all(np.isfinite(Xm)):
+            return i0
+        refs = [s[3] for s in run]
+        U0 = self._control_many(Xm, refs)
+        W = np.empty((m, 13))
+        W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, U0, U0, 1.0  # not compensating: u_fwd = u_0
+        phi, g0, g1 = self.sys.discrete(key * 1e-6)
+        Wp = np.vstack([self._w[None, :], W[:-1]])
+        Bk = Wp @ g0.T + W @ g1.T  # X_k = phi X_k-1 + Bk[k]
+        Xs = np.empty((m, self.sys.n))
+        if self.kf is None:
+            X = self.X
+            for k in range(m):
+                X = phi @ X + Bk[k]
+                Xs[k] = X
+            Fh = Xm @ self.rao.GH1.T - Xs[:, self.s_rao][:, :6] @ self.rao.GH1.T + Xs[:, self.s_rao][:, 6:]
+        else:
+            res = self._fast_kf(phi, Bk, Xm, U0, run, has_att, key * 1e-6, Xs)
+            if res is None:
+                return i0
+            Fh = res
+        # the envelope: the first sample whose command the vehicle would clip
+        env = cfg.envelope
+        stop = m
+        if env is not None:
+            Fprev = np.vstack([self.F_hat[None, :], Fh[:-1]])
+            net = U0 + Fprev
+            az = net[:, 2]
+            lim = (9.80665 - az) * math.tan(env.max_tilt)
+            h = np.hypot(net[:, 0], net[:, 1])
+            bad = (az < env.az_min) | (az > env.az_max) | ((h > lim) & (lim > 0))
+            if bad.any():
+                stop = int(np.argmax(bad))
+        if stop == 0:
+            return i0
+        # outputs
+        x_tilde = Xm @ self.uio.R.T - Xs[:, self.s_uio]
+        up, lo = Xs[:, self.s_up], Xs[:, self.s_lo]
+        r = (np.maximum(Xm - up, lo - Xm) - self.n_bar).max(axis=1)
+        EP = np.zeros((m, 3))
+        for k, ref in enumerate(refs):
+            if ref.position is not None:
+                EP[k] = Xm[k, :3] - ref.position
+        a0 = None
+        if cfg.compensation != "none":
+            a0 = Xs[:, self.s_lr] @ self._Cl.T + U0 @ self._Dl.T
+        th = cfg.engage_threshold
+        dts = np.diff(np.concatenate(([t_prev], T)))
+        zero3 = np.zeros(3)
+        # where compensation would engage: the first armed sample with evidence
+        eng = stop
+        if cfg.compensation != "none":
+            big = np.any(np.abs(Fh[:stop]) > th, axis=1)
+            ev = (r[:stop] > det.thresholds["r"]) | big
+            if det.attack:
+                ev[:] = True
+            if ev.any():
+                eng = int(np.argmax(ev))
+        done = 0
+        if det.armed and eng > 0:
+            flags = det.update_many(key * 1e-6, EP[:eng], x_tilde[:eng], r[:eng])
+            for k in range(eng):
+                out.append(Output(float(T[k]), flags[k], False, False, Fh[k], zero3, EP[k], x_tilde[k],
+                                  float(r[k]), up[k], lo[k], self.sigma, False))
+            done = eng
+        for k in range(done, stop):
+            flag = det.update(float(dts[k]), EP[k], x_tilde[k], float(r[k]), False)
+            F = Fh[k]
+            done = k + 1
+            if cfg.compensation != "none":
+                big = abs(F[0]) > th[0] or abs(F[1]) > th[1] or abs(F[2]) > th[2]
+                if (det.evidence or det.attack or big) and det.armed:
+                    # compensation engages here: finish this sample as step() does
+                    if k > 0:
+                        self._v_prev, self._a0_prev = Xm[k - 1, 3:].copy(), a0[k - 1]
+                    self.X = Xs[k].copy()
+                    self.t, self.F_hat = float(T[k]), F
+                    self._compensate(float(dts[k]), Xm[k], a0[k], F)
+                    w = W[k].copy()
+                    w[6:9] = self._expected(Xm[k], refs[k])
+                    self._was_comp = self.compensating
+                    self._w = w
+                    o = Output(float(T[k]), flag, det.compensated, self.compensating, F, self.u_c,
+                               EP[k], x_tilde[k], float(r[k]), up[k], lo[k], self.sigma, False)
+                    self.last = o
+                    out.append(o)
+                    return i0 + done
+            out.append(Output(float(T[k]), flag, det.compensated, False, F, zero3, EP[k], x_tilde[k],
+                              float(r[k]), up[k], lo[k], self.sigma, False))
+        k = done - 1
+        self.X = Xs[k].copy()
+        self.t, self.F_hat = float(T[k]), Fh[k]
+        self._w = W[k].copy()
+        self.last = out[-1]
+        if cfg.compensation != "none":
+            self._v_prev, self._a0_prev = Xm[k, 3:].copy(), a0[k]
+        return i0 + done
+
+    def _control_many(self, Xm: np.ndarray, refs) -> np.ndarray:
+        """Eq. 5 for each sample (``VehicleModel.control`` on arrays)."""
+        m = self.model
+        n = Xm.shape[0]
+        if all(r.position is not None for r in refs):
+            zero = np.zeros(3)
+            PR = np.array([r.position for r in refs])
+            VR = np.array([zero if r.velocity is None else r.velocity for r in refs])
+            AR = np.array([zero if r.acceleration is None else r.acceleration for r in refs])
+            return -m.kp * (Xm[:, :3] - PR) - m.kv * (Xm[:, 3:] - VR) + AR
+        out = np.empty((n, 3))
+        for k, (x, ref) in enumerate(zip(Xm, refs)):
+            out[k] = m.control(x, ref)
+        return out
+
+    def _fast_kf(self, phi, Bk, Xm, U0, run, has_att, dt, Xs):
+        """The lag-aware filter on the linear path: the vertical axis and the lags first
+        (they depend on nothing else), then the attitude-derived measurements, then
+        the whole system with the measurement updates folded into the recursion."""
+        n = self.sys.n
+        sz = self.s_kf[2]
+        pre = np.zeros(n, bool)
+        pre[self.s_lf] = True
+        pre[sz] = True
+        if np.any(phi[np.ix_(pre, ~pre)]):
+            return None  # the vertical filter or the lags depend on other states
+        m = Xm.shape[0]
+        idx = np.flatnonzero(pre)
+        phi_p = phi[np.ix_(idx, idx)]
+        Bp = Bk[:, idx]
+        loc = {j: q for q, j in enumerate(idx)}
+        zsl = np.array([loc[j] for j in range(sz.start, sz.stop)])
+        kz = self.kf[2]
+        Kz, Cz = kz.steady_gain(dt, 2)
+        Pp = np.empty((m, idx.size))
+        Xp = self.X[idx]
+        Yz = Xm[:, [2, 5]]
+        for k in range(m):
+            Xp = phi_p @ Xp + Bp[k]
+            sz_ = Xp[zsl]
+            Xp[zsl] = sz_ + Kz @ (Yz[k] - Cz @ sz_)
+            Pp[k] = Xp
+        kzi = kz.idx
+        Fz = Pp[:, zsl[kzi["F"]]] + (Pp[:, zsl[kzi["h"]]] if "h" in kzi else 0.0)
+        lf = Pp[:, [loc[j] for j in range(self.s_lf.start, self.s_lf.stop)]]
+        A = lf @ self._Cl.T + U0 @ self._Dl.T  # the forwarded command through the lag
+        A_rate = np.zeros((m, 3))
+        for j, i in enumerate(self._lagged):
+            A_rate[:, i] = lf[:, 2 * j + 1]
+        kx, ky = self.kf[0], self.kf[1]
+        use_att = has_att and kx.lagged and ky.lagged
+        if use_att:
+            att = np.array([s[4][:6] for s in run], dtype=float)
+            acc, acc_rate = attitude_accel_many(att, A[:, 2] + Fz)
+            Z = np.empty((m, 8))
+            Z[:, 0], Z[:, 1], Z[:, 4], Z[:, 5] = Xm[:, 0], Xm[:, 3], Xm[:, 1], Xm[:, 4]
+            Z[:, 2], Z[:, 3] = acc[:, 0] - A[:, 0], acc_rate[:, 0] - A_rate[:, 0]
+            Z[:, 6], Z[:, 7] = acc[:, 1] - A[:, 1], acc_rate[:, 1] - A_rate[:, 1]
+            K, C = self._xy_gain(dt, 4)
+        else:
+            Z = Xm[:, [0, 3, 1, 4]]
+            K, C = self._xy_gain(dt, 2)
+        # fold the updates: X+ = Apost (phi X + b) + Kbar z
+        sxy = slice(self.s_kf[0].start, self.s_kf[1].stop)
+        Apost = np.eye(n)
+        Apost[sxy, sxy] -= K @ C
+        Apost[sz, sz] -= Kz @ Cz
+        Kbar_xy = np.zeros((n, K.shape[1]))
+        Kbar_xy[sxy] = K
+        Kbar_z = np.zeros((n, 2))
+        Kbar_z[sz] = Kz
+        phi_f = Apost @ phi
+        Ck = Bk @ Apost.T + Z @ Kbar_xy.T + Yz @ Kbar_z.T
+        X = self.X
+        for k in range(m):
+            X = phi_f @ X + Ck[k]
+            Xs[k] = X
+        F = np.empty((m, 3))
+        for i in (0, 1):
+            st, ki = Xs[:, self.s_kf[i]], self.kf[i].idx
+            F[:, i] = st[:, ki["F"]] + (st[:, ki["h"]] if "h" in ki else 0.0)
+        F[:, 2] = Xs[:, sz][:, kzi["F"]] + (Xs[:, sz][:, kzi["h"]] if "h" in kzi else 0.0)
+        return F
 
     def _kf_update(self, dt, x, a, a_rate, attitude) -> np.ndarray:
         """Measurement update of the lag-aware filter (steady-state gain for this step

@@ -218,3 +218,20 @@ def attitude_accel(attitude, rates, vertical_accel: float, gravity: float = 9.80
     k = g_az / (bz * bz)
     ad = np.array((-k * (b3d[0] * bz - b3[0] * b3d[2]), -k * (b3d[1] * bz - b3[1] * b3d[2]), 0.0))
     return a, ad
+
+
+def attitude_accel_many(att: np.ndarray, vertical_accel: np.ndarray, gravity: float = 9.80665):
+    """``attitude_accel`` for N samples at once: att (N x 6) = (roll, pitch, yaw, p, q, r)."""
+    ph, th, ps, p, q = att[:, 0], att[:, 1], att[:, 2], att[:, 3], att[:, 4]
+    cph, sph, cth, sth, cps, sps = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
+    r00, r10, r20 = cps * cth, sps * cth, -sth
+    r01, r11, r21 = cps * sth * sph - sps * cph, sps * sth * sph + cps * cph, cth * sph
+    b0, b1, b2 = cps * sth * cph + sps * sph, sps * sth * cph - cps * sph, cth * cph
+    d0, d1, d2 = r00 * q - r01 * p, r10 * q - r11 * p, r20 * q - r21 * p
+    bz = np.maximum(b2, 0.1)
+    g_az = gravity - vertical_accel
+    T = g_az / bz
+    k = g_az / (bz * bz)
+    a = np.stack([-T * b0, -T * b1], axis=1)
+    ad = np.stack([-k * (d0 * bz - b0 * d2), -k * (d1 * bz - b1 * d2)], axis=1)
+    return a, ad

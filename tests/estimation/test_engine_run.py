@@ -1,0 +1,64 @@
+"""Engine.run (many samples at once, the replay path) gives what step() gives."""
+
+import numpy as np
+import pytest
+
+from mavguard.config import GuardConfig
+from mavguard.estimation.engine import Engine
+from mavguard.paths import shipped
+from mavguard.sim import guard_for, run_arm
+from sitl_mock.scenario import load_scenario
+
+from .helpers import GAINS
+
+
+def recorded_calls(name, plant, config, arm, rate=50.0, noise=False):
+    """The engine calls of a live (lockstep) flight: what a replay of its log makes."""
+    sc = load_scenario(name)
+    g = guard_for(sc, GuardConfig.load(str(shipped(config))), noise, rate)
+    calls = []
+    orig = Engine.step
+
+    def spy(self, t, p, v, ref, att=None):
+        calls.append((t, tuple(p), tuple(v), ref, att))
+        return orig(self, t, p, v, ref, att)
+    Engine.step = spy
+    try:
+        run_arm(sc, g, GAINS, arm, plant, rate, noise)
+    finally:
+        Engine.step = orig
+    return g, calls
+
+
+@pytest.mark.parametrize("name,plant,config,arm", [
+    ("paper-bias", "rigid-body", "guard.toml", "ismsc"),
+    ("paper-aud-hybrid", "rigid-body", "guard.toml", "none"),
+    ("paper-hybrid", "point-mass", "guard-point-mass.toml", "ismsc"),
+    ("paper-aud-bias", "point-mass", "guard-point-mass.toml", "compensation"),
+])
+def test_run_matches_step_by_step(name, plant, config, arm):
+    g, calls = recorded_calls(name, plant, config, arm)
+    rng = np.random.default_rng(30)
+    # make the log messy: jitter, a dropped stretch, a reboot, missing attitude
+    messy = []
+    for k, (t, p, v, ref, att) in enumerate(calls):
+        if 600 <= k < 620:
+            continue
+        if k % 97 == 0:
+            att = None
+        t = t + (rng.uniform(-0.002, 0.002) if 700 <= k < 760 else 0.0)
+        if k >= 1200:
+            t -= 20.0  # time_boot_ms went back
+        messy.append((t, p, v, ref, att))
+    compensation = {"compensation": "estimate"}.get(arm, arm)
+    a = Engine(g.engine_config(GAINS, compensation=compensation))
+    b = Engine(g.engine_config(GAINS, compensation=compensation))
+    seq = [a.step(*c) for c in messy]
+    fast = b.run(messy)
+    assert [(o.t, o.flag, o.compensated, o.restarted) for o in seq] == \
+           [(o.t, o.flag, o.compensated, o.restarted) for o in fast]
+    for x, y in zip(seq, fast):
+        np.testing.assert_allclose(y.F_hat, x.F_hat, atol=1e-8, rtol=1e-9)
+        np.testing.assert_allclose(y.u_c, x.u_c, atol=1e-8, rtol=1e-9)
+        np.testing.assert_allclose(y.upper, x.upper, atol=1e-9)
+        assert y.r == pytest.approx(x.r, abs=1e-9)
