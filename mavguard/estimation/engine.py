@@ -264,20 +264,28 @@ class Engine:
             # position + velocity + acceleration: both PX4 offboard and ArduPilot GUIDED
             # accept it; an absent velocity goes out as 0 (its meaning when absent).
             if ref.position is not None:
-                return Reference(ref.position, ref.v(), ref.a() + u, ref.yaw)
+                return Reference.trusted(ref.position, ref.v(), ref.a() + u, ref.yaw)
             return ref.shifted(da=u)
         if ref.position is None:
             return ref.shifted(da=u)  # no position to offset: nothing better to do
         return ref.shifted(dp=u / self.model.kp)
 
-    def _expected(self, x, ref: Reference) -> np.ndarray:
+    def _expected(self, x, ref: Reference, u_0: np.ndarray) -> np.ndarray:
         """Eq. 5 for the forwarded setpoint, less what the envelope will clip off.
 
+        Forwarding adds u_c to the command whichever delivery is used (a_sp += u_c, or
+        p_sp += u_c / kp), as long as the GCS's setpoint has a position, a velocity or
+        an acceleration to carry it; ``u_0`` is Eq. 5 for the GCS's setpoint itself.
         The vehicle executes sat(u_fwd + F_a); with the current estimate the clipped
         excess is s = (u_fwd + F_hat) - sat(u_fwd + F_hat), and the estimators are fed
         u_fwd - s so that their model saturates where the vehicle does.
         """
-        u = self.model.control(x, self.forward(ref))
+        u = u_0
+        if self.compensating and self.u_c.any():
+            if ref.position is None and ref.velocity is None and ref.acceleration is None:
+                u = self.model.control(x, self.forward(ref))
+            else:
+                u = u_0 + self.u_c
         env = self.cfg.envelope
         if env is None:
             return u
@@ -325,8 +333,8 @@ class Engine:
                 return self.last  # a duplicate sample
             self.restart()
             restarted = True
-        u_fwd = self._expected(x, ref)
         u_0 = self.model.control(x, ref)
+        u_fwd = self._expected(x, ref, u_0)
         w = np.concatenate([x, u_fwd, u_0, (1.0,)])
         X = self.X
         if self.t is None:
@@ -360,7 +368,7 @@ class Engine:
         flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
         self._compensate(dt, x, a0, F_hat)
         # the forwarded setpoint changes now: the next step starts from the new command
-        u_next = self._expected(x, ref) if self.compensating or self._was_comp else u_fwd
+        u_next = self._expected(x, ref, u_0) if self.compensating or self._was_comp else u_fwd
         self._was_comp = self.compensating
         w[6:9] = u_next
         self._w = w
@@ -511,7 +519,7 @@ class Engine:
                     self.t, self.F_hat = float(T[k]), F
                     self._compensate(float(dts[k]), Xm[k], a0[k], F)
                     w = W[k].copy()
-                    w[6:9] = self._expected(Xm[k], refs[k])
+                    w[6:9] = self._expected(Xm[k], refs[k], U0[k])
                     self._was_comp = self.compensating
                     self._w = w
                     o = Output(float(T[k]), flag, det.compensated, self.compensating, F, self.u_c,
@@ -670,16 +678,27 @@ class Engine:
         if self.kf is None or self.cfg.predict == "none":
             return self.F_hat
         tau = 0.5 * dt + self.cfg.latency
-        ramp = self.cfg.predict == "full"
-        out = np.empty(3)
-        for i, (ax, s) in enumerate(zip(self.kf, self.s_kf)):
-            st, k = self.X[s], ax.idx
-            f = st[k["F"]] + (st[k["Fd"]] * tau if ramp else 0.0)
-            if "h" in k:
-                wn = ax.omega
-                f += st[k["h"]] * math.cos(wn * tau) + st[k["hd"]] / wn * math.sin(wn * tau)
-            out[i] = f
-        return out
+        X = self.X
+        iF, iFd, ih, ihd, w = self._pred_idx
+        f = X[iF] + (X[iFd] * tau if self.cfg.predict == "full" else 0.0)
+        if ih is not None:
+            f = f + X[ih] * np.cos(w * tau) + X[ihd] / w * np.sin(w * tau)
+        return f
+
+    @property
+    def _pred_idx(self):
+        idx = getattr(self, "_pred_idx_cache", None)
+        if idx is None:
+            s, ax = self.s_kf, self.kf
+            iF = np.array([s[i].start + ax[i].idx["F"] for i in range(3)])
+            iFd = np.array([s[i].start + ax[i].idx["Fd"] for i in range(3)])
+            ih = ihd = None
+            w = ax[0].omega
+            if "h" in ax[0].idx:
+                ih = np.array([s[i].start + ax[i].idx["h"] for i in range(3)])
+                ihd = np.array([s[i].start + ax[i].idx["hd"] for i in range(3)])
+            idx = self._pred_idx_cache = (iF, iFd, ih, ihd, w)
+        return idx
 
     def _compensate(self, dt: float, x, a0, F_hat) -> None:
         """Engagement and the integral sliding mode controller (Pan et al., Eq. 37-39).
@@ -729,8 +748,9 @@ class Engine:
             u = -self._predicted_attack(dt)
             if self._switch:
                 # -rho (WB)^-1 sigma / max(|sigma|, phi)   (39), WB = I
-                u = u - cfg.rho * self.sigma / max(float(np.linalg.norm(self.sigma)), cfg.phi)
-            nrm = float(np.linalg.norm(u))
+                sg = self.sigma
+                u = u - cfg.rho * sg / max(math.sqrt(sg[0] * sg[0] + sg[1] * sg[1] + sg[2] * sg[2]), cfg.phi)
+            nrm = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
             if nrm > cfg.u_max:
                 u = u * (cfg.u_max / nrm)
             self.u_c = u

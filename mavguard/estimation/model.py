@@ -63,6 +63,17 @@ class Reference:
         object.__setattr__(self, "velocity", _opt_vec(self.velocity, "velocity"))
         object.__setattr__(self, "acceleration", _opt_vec(self.acceleration, "acceleration"))
 
+    @classmethod
+    def trusted(cls, position, velocity, acceleration, yaw=None) -> "Reference":
+        """Construct without validation from float 3-arrays (or None) the caller has
+        already checked: the guard builds one per forwarded setpoint, on the hot path."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "position", position)
+        object.__setattr__(obj, "velocity", velocity)
+        object.__setattr__(obj, "acceleration", acceleration)
+        object.__setattr__(obj, "yaw", yaw)
+        return obj
+
     def p(self) -> np.ndarray:
         return self.position if self.position is not None else np.zeros(3)
 
@@ -81,7 +92,7 @@ class Reference:
         pos = self.position if dp is None else self.p() + dp
         vel = self.velocity if dv is None else self.v() + dv
         acc = self.acceleration if da is None else self.a() + da
-        return Reference(pos, vel, acc, self.yaw)
+        return Reference.trusted(pos, vel, acc, self.yaw)
 
 
 @dataclass(frozen=True)
