@@ -68,8 +68,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--max-behind", type=float, default=0.1, metavar="S",
                    help="fail-open when a telemetry sample is older than S vehicle seconds when the "
                         "estimator gets to it")
-    p.add_argument("--pipeline", choices=("thread", "inline"), default="thread",
-                   help="run the stages in a worker thread or inline after forwarding (docs/proxy.md)")
+    p.add_argument("--pipeline", choices=("inline", "thread"), default="inline",
+                   help="run the stages in the forwarding thread once a burst has been forwarded "
+                        "(inline), or in a worker thread (docs/proxy.md has the measurements)")
+    p.add_argument("--switch-interval", type=float, default=200.0, metavar="US",
+                   help="thread pipeline: the interpreter's thread switch interval while the proxy runs, "
+                        "in microseconds (how long a datagram may wait for the stages' thread)")
     p.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                    help="one status line on stderr every S wall seconds (0: none)")
     p.add_argument("--no-statustext", action="store_true", help="do not send STATUSTEXT alerts to the GCS")
@@ -179,7 +183,10 @@ def build(args, log=None):
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
-    fwd = Forwarder(gcs, vehicle, guard, compensate, pipeline=args.pipeline, recording=recording)
+    if not args.switch_interval > 0:
+        raise UserError("--switch-interval must be positive")
+    fwd = Forwarder(gcs, vehicle, guard, compensate, pipeline=args.pipeline, recording=recording,
+                    switch_interval=args.switch_interval * 1e-6)
     info = {"mode": args.mode, "compensation": comp_mode if args.mode == "compensate" else "none",
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,

@@ -131,6 +131,9 @@ class Transport:
     def recv(self, limit: int = 64) -> list[tuple[bytes, Address]]:
         raise NotImplementedError
 
+    def recv_one(self) -> Optional[bytes]:
+        raise NotImplementedError
+
     def send(self, data: bytes) -> None:
         raise NotImplementedError
 
@@ -216,6 +219,27 @@ class UdpIn(Transport):
             self.rx_datagrams += len(out)
         return out
 
+    def recv_one(self):
+        """One waiting datagram, or None (the hot loop forwards each as soon as it is read)."""
+        recvfrom = self.sock.recvfrom
+        while True:
+            try:
+                data, addr = recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except ConnectionRefusedError:
+                continue
+            except OSError:
+                return None
+            self.rx_bytes += len(data)
+            self.rx_datagrams += 1
+            p = self._peers
+            if addr in p:
+                p[addr] = self._clock()
+            else:
+                self._learn(addr, self._clock())
+            return data
+
     def send(self, data: bytes) -> None:
         peers = self._peer_list
         if not peers:
@@ -278,6 +302,25 @@ class UdpOut(Transport):
             out.append((data, addr))
         self.rx_datagrams += len(out)
         return out
+
+    def recv_one(self):
+        recvfrom = self.sock.recvfrom
+        peer = self._peer
+        while True:
+            try:
+                data, addr = recvfrom(MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except ConnectionRefusedError:
+                continue
+            except OSError:
+                return None
+            if addr != peer:
+                self.rx_foreign += 1
+                continue
+            self.rx_bytes += len(data)
+            self.rx_datagrams += 1
+            return data
 
     def send(self, data: bytes) -> None:
         try:

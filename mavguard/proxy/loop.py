@@ -10,16 +10,19 @@ One thread owns both sockets and does, per datagram, only this::
 Everything else -- decoding, the estimator, alerts, recording, status -- runs in the
 *stages* (``guard.py``), off the hot path.  Two ways to run them (``pipeline``):
 
-* ``"thread"`` (default): a worker thread takes the queued entries in batches
-  (``queue.SimpleQueue``, never more than ``max_queue`` waiting: beyond that entries
-  are dropped, counted, and the vehicles go fail-open).  The forwarding thread blocks
-  in ``poll`` with the GIL released, so a datagram that arrives while the estimator
-  runs waits only for the interpreter's switch interval, which is lowered to
-  ``switch_interval`` (default 200 us) for this process.
-* ``"inline"``: the stages run in the forwarding thread, after every datagram that was
-  waiting has been forwarded.  A datagram that arrives during an estimator step
-  (~0.2-0.3 ms) waits for it to finish.
+* ``"inline"`` (default): in the forwarding thread, but only once the link has been
+  quiet for ``idle_gap`` (200 us) -- so a burst of telemetry is forwarded before the
+  estimator starts -- or when the oldest entry has waited ``max_defer`` (2 ms).  A
+  datagram that arrives while a stage runs (an estimator step: ~0.2-0.3 ms, at 50 Hz
+  about 1 % of the time) waits for it.
+* ``"thread"``: a worker thread takes the queued entries in batches
+  (``queue.SimpleQueue``).  CPython's GIL still serialises the two threads, so a
+  datagram that arrives during a step waits for the interpreter's switch interval
+  (lowered to ``switch_interval``, 200 us, for this process) and every queued entry
+  costs a thread wake-up in the hot path.
 
+In both, at most ``max_queue`` entries wait (beyond: dropped, counted, the vehicles go
+fail-open) and only the newest telemetry sample of a batch is estimated on.
 docs/proxy.md has the measurements behind the default.  Frames the stages originate
 (STATUSTEXT, rate requests) are put in ``guard.outbox`` and sent by this loop, so
 only this thread touches the sockets.
@@ -62,9 +65,10 @@ class StopFlag:
 
 
 class Forwarder:
-    def __init__(self, gcs, vehicle, guard: Guard, compensate=None, *, pipeline: str = "thread",
+    def __init__(self, gcs, vehicle, guard: Guard, compensate=None, *, pipeline: str = "inline",
                  recording: bool = False, max_queue: int = 20000, switch_interval: float = 2e-4,
-                 tick_interval: float = 0.1, batch: int = 64):
+                 tick_interval: float = 0.1, batch: int = 64, idle_gap: float = 2e-4,
+                 max_defer: float = 2e-3):
         if pipeline not in PIPELINES:
             raise ValueError(f"pipeline must be one of {PIPELINES}")
         self.gcs = gcs
@@ -77,6 +81,9 @@ class Forwarder:
         self.switch_interval = switch_interval
         self.tick_interval = tick_interval
         self.batch = batch
+        self.idle_gap = idle_gap
+        self.max_defer = max_defer
+        self._inline_first = 0.0
         self.frames_gcs = 0
         self.frames_vehicle = 0
         self.datagrams_gcs = 0
@@ -117,6 +124,8 @@ class Forwarder:
 
     def _enqueue(self, entry) -> None:
         if self.pipeline == "inline":
+            if not self._inline:
+                self._inline_first = entry[2]
             self._inline.append(entry)
             return
         q = self._q
@@ -136,7 +145,11 @@ class Forwarder:
         transform = self.compensate.transform if self.compensate is not None and self.compensate.enabled else None
         send = self.vehicle.send
         recording = self.recording
-        for data, _addr in self.gcs.recv(self.batch):
+        recv = self.gcs.recv_one
+        for _ in range(self.batch):
+            data = recv()
+            if data is None:
+                break
             items = split(data)
             repl = None
             want = recording
@@ -170,7 +183,11 @@ class Forwarder:
         send = self.gcs.send
         recording = self.recording
         interest = VEHICLE_INTEREST
-        for data, _addr in self.vehicle.recv(self.batch):
+        recv = self.vehicle.recv_one
+        for _ in range(self.batch):
+            data = recv()
+            if data is None:
+                break
             send(data)
             items = split(data)
             want = recording
@@ -247,10 +264,8 @@ class Forwarder:
         g = self.guard
         start = time.monotonic()
         end = None if duration is None else start + duration
-        poller = select.poll()
         gfd, vfd, wfd = self.gcs.fileno(), self.vehicle.fileno(), self._wake_r
-        for fd in (gfd, vfd, wfd):
-            poller.register(fd, select.POLLIN)
+        fds = [vfd, gfd, wfd]
         inline = self.pipeline == "inline"
         old_switch = sys.getswitchinterval()
         if not inline:
@@ -259,6 +274,9 @@ class Forwarder:
             self._worker.start()
         next_tick = start + self.tick_interval
         from_gcs, from_vehicle = self._from_gcs, self._from_vehicle
+        gap, defer = self.idle_gap, self.max_defer
+        last_rx = start
+        _select = select.select
         try:
             while not stop:
                 now = time.monotonic()
@@ -266,37 +284,42 @@ class Forwarder:
                     stop.set("duration")
                     break
                 if inline:
-                    dl = g.next_deadline()
-                    until = next_tick if dl is None else min(next_tick, dl)
-                    timeout = 0 if self._inline else max(0, int((until - now) * 1000) + 1)
+                    if self._inline:
+                        # the stages wait for a quiet moment (a burst passes first), at most ``defer``
+                        timeout = max(0.0, min(last_rx + gap, self._inline_first + defer) - now)
+                    else:
+                        dl = g.next_deadline()
+                        timeout = max(0.0, (next_tick if dl is None else min(next_tick, dl)) - now)
                 else:
-                    timeout = 200
+                    timeout = 0.2
                 try:
-                    events = poller.poll(timeout)
+                    ready, _, _ = _select(fds, (), (), timeout)
                 except InterruptedError:
                     continue
-                for fd, _ev in events:
-                    if fd == vfd:
-                        from_vehicle()
-                    elif fd == gfd:
-                        from_gcs()
-                    else:
-                        self._woken = False
-                        try:
-                            while os.read(wfd, 4096):
+                if ready:
+                    for fd in ready:
+                        if fd == vfd:
+                            from_vehicle()
+                        elif fd == gfd:
+                            from_gcs()
+                        else:
+                            self._woken = False
+                            try:
+                                while os.read(wfd, 4096):
+                                    pass
+                            except (BlockingIOError, OSError):
                                 pass
-                        except (BlockingIOError, OSError):
-                            pass
+                    last_rx = time.monotonic()
                 if g.outbox:
                     self._flush_outbox()
                 if inline:
-                    if events and 0 < len(self._inline) < 256:
-                        continue  # more may be waiting: forward it before the stages run
                     now = time.monotonic()
-                    if self._inline:
-                        batch, self._inline = self._inline, []
-                        g.process(batch)
-                    else:
+                    pending = self._inline
+                    if pending and (now - last_rx >= gap or now - self._inline_first >= defer
+                                    or len(pending) >= 512):
+                        self._inline = []
+                        g.process(pending)
+                    elif not pending:
                         g.idle(now)
                     if now >= next_tick:
                         next_tick = now + self.tick_interval
