@@ -168,7 +168,9 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
             break
         if k % sp_every == 0 or k % every == 0:
             # each setpoint the GCS sends passes the guard, then the attacker
-            fwd = to_setpoint(engine.forward(to_reference(sp_gcs), t))
+            fwd_ref = engine.forward(to_reference(sp_gcs), t)
+            engine.forwarded(fwd_ref)
+            fwd = to_setpoint(fwd_ref)
             plnt.set_setpoint(scenario.attack.tamper(fwd, t))
         plnt.set_disturbance(scenario.disturbances.at(t))
         plnt.step(dtp)

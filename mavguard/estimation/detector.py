@@ -152,9 +152,11 @@ class Detector:
         """Past the warm-up: verdicts (and compensation) may start."""
         return self.elapsed >= self.cfg.warmup - 1e-9
 
-    def update_many(self, dt: float, e_p, x_tilde, r) -> list:
-        """``update`` for N samples every ``dt`` seconds while not compensating (the
-        engine's linear path): the flags after each sample.  Requires ``armed``."""
+    def update_many(self, dt: float, e_p, x_tilde, r):
+        """``update`` for N samples every ``dt`` seconds (the engine's linear path).
+        Requires ``armed``.  Returns per sample: the flags, the attack evidence (r above
+        its threshold), the attack condition and the filtered |e_p|; ``compensated`` is
+        left to the caller, which knows when compensation ran."""
         import numpy as np
 
         c = self.cfg
@@ -179,8 +181,7 @@ class Detector:
         self.attack = att[-1]
         self.aud = uio[-1] or (track[-1] and not self.attack)
         self.flag = flags[-1]
-        self.compensated = False
-        return flags
+        return flags, ev, att, ep_n
 
     def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool) -> int:
         c = self.cfg

@@ -59,6 +59,7 @@ from .uio import UIO
 COMPENSATION = ("none", "estimate", "ismsc")
 DELIVERY = ("accel", "offset")
 ESTIMATORS = ("rao", "lagaware")
+FORWARDED = "forwarded"  # Engine.run item tag: (FORWARDED, setpoint sent to the vehicle)
 
 
 @dataclass
@@ -253,6 +254,8 @@ class Engine:
         self.s_rao, self.s_kf = s_rao, s_kf
         self.X = np.zeros(n)
         self._w = None  # the inputs at the start of the current step (after the last correction)
+        self._x = None  # the state of the last sample
+        self.fwd: Optional[Reference] = None  # the setpoint in force at the vehicle (forwarded())
 
     # -- the correction as the vehicle receives it -------------------------------
     def forward(self, ref: Reference, t: Optional[float] = None) -> Reference:
@@ -270,28 +273,35 @@ class Engine:
             return ref.shifted(da=u)  # no position to offset: nothing better to do
         return ref.shifted(dp=u / self.model.kp)
 
-    def _expected(self, x, ref: Reference, u_0: np.ndarray) -> np.ndarray:
-        """Eq. 5 for the forwarded setpoint, less what the envelope will clip off.
+    def _expected(self, x, fwd: Reference) -> np.ndarray:
+        """Eq. 5 for the setpoint in force at the vehicle, less what the envelope clips.
 
-        Forwarding adds u_c to the command whichever delivery is used (a_sp += u_c, or
-        p_sp += u_c / kp), as long as the GCS's setpoint has a position, a velocity or
-        an acceleration to carry it; ``u_0`` is Eq. 5 for the GCS's setpoint itself.
         The vehicle executes sat(u_fwd + F_a); with the current estimate the clipped
         excess is s = (u_fwd + F_hat) - sat(u_fwd + F_hat), and the estimators are fed
         u_fwd - s so that their model saturates where the vehicle does.
         """
-        u = u_0
-        if self.compensating and self.u_c.any():
-            if ref.position is None and ref.velocity is None and ref.acceleration is None:
-                u = self.model.control(x, self.forward(ref))
-            else:
-                u = u_0 + self.u_c
+        u = self.model.control(x, fwd)
         env = self.cfg.envelope
         if env is None:
             return u
         net = u + self.F_hat
         clipped = env.clip(net)
         return u if clipped is net else u - (net - clipped)
+
+    def forwarded(self, fwd: Reference) -> None:
+        """The setpoint the vehicle was sent (rewritten or not): in force from now on.
+
+        Call it for every setpoint that goes to the vehicle -- the GCS's as forwarded,
+        and any the guard sends itself.  The observers then expect the vehicle to
+        execute what it was actually sent: a correction that could not be delivered
+        (fail-open, a signed frame) is not assumed delivered, and a replay that makes
+        the same calls from the recording reaches the same state.  Until the first
+        call the GCS's own reference is taken to be in force.
+        """
+        self.fwd = fwd
+        if self._w is not None and self._x is not None:
+            # the command changes now: the current interval starts from the new one
+            self._w[6:9] = self._expected(self._x, fwd)
 
     # -- one telemetry sample ----------------------------------------------------
     def restart(self) -> None:
@@ -334,7 +344,7 @@ class Engine:
             self.restart()
             restarted = True
         u_0 = self.model.control(x, ref)
-        u_fwd = self._expected(x, ref, u_0)
+        u_fwd = self._expected(x, ref if self.fwd is None else self.fwd)
         w = np.concatenate([x, u_fwd, u_0, (1.0,)])
         X = self.X
         if self.t is None:
@@ -367,87 +377,107 @@ class Engine:
         e_p = x[:3] - ref.position if ref.position is not None else np.zeros(3)
         flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
         self._compensate(dt, x, a0, F_hat)
-        # the forwarded setpoint changes now: the next step starts from the new command
-        u_next = self._expected(x, ref, u_0) if self.compensating or self._was_comp else u_fwd
-        self._was_comp = self.compensating
-        w[6:9] = u_next
-        self._w = w
+        self._w = w  # forwarded() moves its command part when a new setpoint goes out
+        self._x = x
         out = Output(t, flag, self.detector.compensated, self.compensating, F_hat, self.u_c,
                      e_p, x_tilde, r, upper, lower, self.sigma, restarted)
         self.last = out
         return out
 
-    _was_comp = False
 
     # -- many samples at once (replay) ----------------------------------------------
-    def run(self, samples) -> list:
-        """``step`` for each (t, p, v, ref, attitude) in ``samples``, in order; the same
-        results to floating-point round-off, much faster on long logs.
+    def run(self, items) -> list:
+        """``step`` and ``forwarded`` for a sequence of items, in order: each item is a
+        sample (t, p, v, ref, attitude) or (FORWARDED, setpoint).  Returns the outputs of
+        the samples: the same as calling ``step`` for each, to floating-point round-off,
+        much faster on long logs.
 
-        Where nothing nonlinear can happen -- not compensating, the envelope not
-        clipping, a constant step length -- the chain is one linear time-invariant
-        recursion driven by known inputs, so a run of such samples is computed with
-        their inputs, commands and outputs as arrays and one matrix product per
-        sample.  The first sample at which compensation would engage, the envelope
-        would clip, the step length changes or the chain restarts goes through
+        Between the events that make the chain nonlinear -- the envelope clipping, the
+        step length changing, a restart -- the chain is one linear time-invariant
+        recursion driven by known inputs (the samples and the setpoints in force), so a
+        run of samples is computed with its inputs, commands and outputs as arrays and
+        one matrix product per sample; detection and compensation, which do not feed
+        back into the observers, follow on the arrays.  Anything else goes through
         ``step`` as usual, from the exact state before it.
         """
-        samples = list(samples)
+        items = list(items)
         out: list = []
-        i, n = 0, len(samples)
+        i, n = 0, len(items)
         hold = 0  # after a linear run ends early, go sample by sample for a while
         while i < n:
+            it = items[i]
+            if it[0] is FORWARDED:
+                self.forwarded(it[1])
+                i += 1
+                continue
             j = i
-            if hold <= 0 and self._fast_ok():
-                j = self._fast(samples, i, out)
-                if j - i < self.FAST_MAX and j < n:
-                    hold = self.FAST_MIN  # it stopped at something nonlinear
+            if hold <= 0 and self.t is not None and self._w is not None:
+                j = self._fast(items, i, out)
+                if j < n and self._fast_stopped:
+                    hold = self.FAST_MIN
             if j == i:
-                out.append(self.step(*samples[i]))
+                out.append(self.step(*it))
                 j = i + 1
                 hold -= 1
             i = j
         return out
 
     FAST_MIN, FAST_MAX = 8, 256
+    _fast_stopped = False
 
-    def _fast_ok(self) -> bool:
-        return (self.t is not None and not self.compensating and not self._was_comp
-                and self._w is not None)
-
-    def _fast(self, samples, i0: int, out: list) -> int:
-        """Process a run of samples from ``i0`` on the linear path; return the next index."""
+    def _fast(self, items, i0: int, out: list) -> int:
+        """A run of samples from ``i0`` on the linear path; return the next item index."""
         cfg, det = self.cfg, self.detector
+        self._fast_stopped = True
+        if not det.armed:
+            return i0  # the warm-up goes sample by sample
         t_prev = self.t
-        first = samples[i0]
-        dt = first[0] - t_prev
+        dt = items[i0][0] - t_prev
         if not 0 < dt <= cfg.max_gap:
             return i0
         key = int(round(dt * 1e6))
-        has_att = first[4] is not None
-        m = 0
+        has_att = items[i0][4] is not None
+        steps, fwd_at, fwd_after = [], [], []
+        fwd = self.fwd
         t_last = t_prev
-        for t, _, _, _, att in samples[i0:i0 + self.FAST_MAX]:
-            if int(round((t - t_last) * 1e6)) != key or (att is not None) != has_att:
+        j = i0
+        n = len(items)
+        while j < n and len(steps) < self.FAST_MAX:
+            it = items[j]
+            if it[0] is FORWARDED:
+                fwd = it[1]
+                if fwd_after:
+                    fwd_after[-1] = fwd
+                j += 1
+                continue
+            if int(round((it[0] - t_last) * 1e6)) != key or (it[4] is not None) != has_att:
                 break
-            t_last = t
-            m += 1
+            steps.append(j)
+            fwd_at.append(fwd)
+            fwd_after.append(fwd)
+            t_last = it[0]
+            j += 1
+        m = len(steps)
         if m < self.FAST_MIN:
             return i0
-        run = samples[i0:i0 + m]
-        T = np.fromiter((s[0] for s in run), float, m)
+        run = [items[q] for q in steps]
+        T = np.fromiter((r[0] for r in run), float, m)
         Xm = np.empty((m, 6))
-        for k, s in enumerate(run):
-            Xm[k, :3] = s[1]
-            Xm[k, 3:] = s[2]
+        for k, r in enumerate(run):
+            Xm[k, :3] = r[1]
+            Xm[k, 3:] = r[2]
         if not np.all(np.isfinite(Xm)):
             return i0
-        refs = [s[3] for s in run]
+        refs = [r[3] for r in run]
         U0 = self._control_many(Xm, refs)
+        UF = self._control_many(Xm, [r if f is None else f for r, f in zip(refs, fwd_at)])
+        UA = self._control_many(Xm, [r if f is None else f for r, f in zip(refs, fwd_after)])
         W = np.empty((m, 13))
-        W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, U0, U0, 1.0  # not compensating: u_fwd = u_0
+        W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
+        Wa = W.copy()
+        Wa[:, 6:9] = UA
         phi, g0, g1 = self.sys.discrete(key * 1e-6)
-        Wp = np.vstack([self._w[None, :], W[:-1]])
+        Wp = np.vstack([self._w[None, :], Wa[:-1]])
         Bk = Wp @ g0.T + W @ g1.T  # X_k = phi X_k-1 + Bk[k]
         Xs = np.empty((m, self.sys.n))
         if self.kf is None:
@@ -455,88 +485,134 @@ class Engine:
             for k in range(m):
                 X = phi @ X + Bk[k]
                 Xs[k] = X
-            Fh = Xm @ self.rao.GH1.T - Xs[:, self.s_rao][:, :6] @ self.rao.GH1.T + Xs[:, self.s_rao][:, 6:]
+            xr = Xs[:, self.s_rao]
+            Fh = (Xm - xr[:, :6]) @ self.rao.GH1.T + xr[:, 6:]
         else:
-            res = self._fast_kf(phi, Bk, Xm, U0, run, has_att, key * 1e-6, Xs)
-            if res is None:
+            Fh = self._fast_kf(phi, Bk, Xm, UF, run, has_att, key * 1e-6, Xs)
+            if Fh is None:
                 return i0
-            Fh = res
-        # the envelope: the first sample whose command the vehicle would clip
-        env = cfg.envelope
+        # the envelope: the first sample whose command (at the step, or after the
+        # setpoints that followed it) the vehicle would clip
         stop = m
+        env = cfg.envelope
         if env is not None:
             Fprev = np.vstack([self.F_hat[None, :], Fh[:-1]])
-            net = U0 + Fprev
-            az = net[:, 2]
-            lim = (9.80665 - az) * math.tan(env.max_tilt)
-            h = np.hypot(net[:, 0], net[:, 1])
-            bad = (az < env.az_min) | (az > env.az_max) | ((h > lim) & (lim > 0))
+            bad = self._clips(UF + Fprev)  # at step k, with F_hat_k-1
+            bad_after = self._clips(UA + Fh)  # after step k, with F_hat_k
+            bad[1:] |= bad_after[:-1]
             if bad.any():
                 stop = int(np.argmax(bad))
         if stop == 0:
             return i0
-        # outputs
-        x_tilde = Xm @ self.uio.R.T - Xs[:, self.s_uio]
-        up, lo = Xs[:, self.s_up], Xs[:, self.s_lo]
-        r = (np.maximum(Xm - up, lo - Xm) - self.n_bar).max(axis=1)
+        if stop == m:
+            self._fast_stopped = False
+        m = stop
+        x_tilde = Xm[:m] @ self.uio.R.T - Xs[:m, self.s_uio]
+        up, lo = Xs[:m, self.s_up], Xs[:m, self.s_lo]
+        r = (np.maximum(Xm[:m] - up, lo - Xm[:m]) - self.n_bar).max(axis=1)
         EP = np.zeros((m, 3))
-        for k, ref in enumerate(refs):
+        for k, ref in enumerate(refs[:m]):
             if ref.position is not None:
                 EP[k] = Xm[k, :3] - ref.position
-        a0 = None
-        if cfg.compensation != "none":
-            a0 = Xs[:, self.s_lr] @ self._Cl.T + U0 @ self._Dl.T
-        th = cfg.engage_threshold
-        dts = np.diff(np.concatenate(([t_prev], T)))
-        zero3 = np.zeros(3)
-        # where compensation would engage: the first armed sample with evidence
-        eng = stop
-        if cfg.compensation != "none":
-            big = np.any(np.abs(Fh[:stop]) > th, axis=1)
-            ev = (r[:stop] > det.thresholds["r"]) | big
-            if det.attack:
-                ev[:] = True
-            if ev.any():
-                eng = int(np.argmax(ev))
-        done = 0
-        if det.armed and eng > 0:
-            flags = det.update_many(key * 1e-6, EP[:eng], x_tilde[:eng], r[:eng])
-            for k in range(eng):
-                out.append(Output(float(T[k]), flags[k], False, False, Fh[k], zero3, EP[k], x_tilde[k],
-                                  float(r[k]), up[k], lo[k], self.sigma, False))
-            done = eng
-        for k in range(done, stop):
-            flag = det.update(float(dts[k]), EP[k], x_tilde[k], float(r[k]), False)
-            F = Fh[k]
-            done = k + 1
-            if cfg.compensation != "none":
-                big = abs(F[0]) > th[0] or abs(F[1]) > th[1] or abs(F[2]) > th[2]
-                if (det.evidence or det.attack or big) and det.armed:
-                    # compensation engages here: finish this sample as step() does
-                    if k > 0:
-                        self._v_prev, self._a0_prev = Xm[k - 1, 3:].copy(), a0[k - 1]
-                    self.X = Xs[k].copy()
-                    self.t, self.F_hat = float(T[k]), F
-                    self._compensate(float(dts[k]), Xm[k], a0[k], F)
-                    w = W[k].copy()
-                    w[6:9] = self._expected(Xm[k], refs[k], U0[k])
-                    self._was_comp = self.compensating
-                    self._w = w
-                    o = Output(float(T[k]), flag, det.compensated, self.compensating, F, self.u_c,
-                               EP[k], x_tilde[k], float(r[k]), up[k], lo[k], self.sigma, False)
-                    self.last = o
-                    out.append(o)
-                    return i0 + done
-            out.append(Output(float(T[k]), flag, det.compensated, False, F, zero3, EP[k], x_tilde[k],
-                              float(r[k]), up[k], lo[k], self.sigma, False))
-        k = done - 1
+        a0 = Xs[:m, self.s_lr] @ self._Cl.T + U0[:m] @ self._Dl.T
+        Fh = Fh[:m]
+        Fpred = self._predicted_many(Xs[:m], key * 1e-6)
+        flags, ev, att, ep_f = det.update_many(key * 1e-6, EP, x_tilde, r)
+        comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm[:m], a0, Fh, Fpred, ev, att)
+        eps = det.thresholds["eps"]
+        for k in range(m):
+            compd = bool(att[k] and comp_before[k] and ep_f[k] <= eps)
+            out.append(Output(float(T[k]), flags[k], compd, bool(comp[k]), Fh[k], uc[k], EP[k],
+                              x_tilde[k], float(r[k]), up[k], lo[k], sig[k], False))
+        det.compensated = out[-1].compensated
+        k = m - 1
         self.X = Xs[k].copy()
         self.t, self.F_hat = float(T[k]), Fh[k]
-        self._w = W[k].copy()
+        self._w, self._x = W[k].copy(), Xm[k].copy()
+        self.fwd = fwd_at[k]
         self.last = out[-1]
-        if cfg.compensation != "none":
-            self._v_prev, self._a0_prev = Xm[k, 3:].copy(), a0[k]
-        return i0 + done
+        return steps[k] + 1
+
+    def _clips(self, net: np.ndarray) -> np.ndarray:
+        env = self.cfg.envelope
+        az = net[:, 2]
+        azc = np.clip(az, env.az_min, env.az_max)
+        lim = (9.80665 - azc) * math.tan(env.max_tilt)
+        h = np.hypot(net[:, 0], net[:, 1])
+        return (azc != az) | ((h > lim) & (lim > 0))
+
+    def _predicted_many(self, Xs: np.ndarray, dt: float) -> np.ndarray:
+        """``_predicted_attack`` for each row of states."""
+        if self.kf is None or self.cfg.predict == "none":
+            return None  # no prediction: the estimate itself
+        tau = 0.5 * dt + self.cfg.latency
+        iF, iFd, ih, ihd, w = self._pred_idx
+        f = Xs[:, iF] + (Xs[:, iFd] * tau if self.cfg.predict == "full" else 0.0)
+        if ih is not None:
+            f = f + Xs[:, ih] * np.cos(w * tau) + Xs[:, ihd] / w * np.sin(w * tau)
+        return f
+
+    def _compensate_many(self, dt, Xm, a0, Fh, Fpred, ev, att):
+        """``_compensate`` over a run: engagement from the detector's evidence, then the
+        ISMSC of each engaged stretch on the arrays (sigma by a trapezoid cumulative sum)."""
+        cfg = self.cfg
+        m = Xm.shape[0]
+        comp = np.zeros(m, bool)
+        before = np.zeros(m, bool)
+        uc = np.zeros((m, 3))
+        sig = np.zeros((m, 3))
+        if cfg.compensation == "none":
+            self._v_prev, self._a0_prev = None, None
+            if m:
+                self._v_prev, self._a0_prev = Xm[-1, 3:].copy(), a0[-1]
+            return comp, before, uc, [self.sigma] * m if m else []
+        th = cfg.engage_threshold
+        big = np.any(np.abs(Fh) > th, axis=1)
+        evidence = np.asarray(ev) | np.asarray(att) | big
+        V = Xm[:, 3:]
+        on = self.compensating
+        starts = []  # (k, v0, a0_prev, integral) for each stretch that runs in this run
+        if on:
+            starts.append((0, self._v0, self._a_prev, self._int))
+        for k in range(m):
+            before[k] = on
+            if evidence[k] and not on:
+                on = True
+                v0 = self._v_prev if k == 0 else V[k - 1]
+                ap = self._a0_prev if k == 0 else a0[k - 1]
+                starts.append((k, v0 if v0 is not None else V[k], ap if ap is not None else a0[k], np.zeros(3)))
+            elif not evidence[k] and on and not att[k]:
+                on = False
+            comp[k] = on
+        Fp = Fh if Fpred is None else Fpred
+        for q, (k0, v0, ap, integral) in enumerate(starts):
+            k1 = k0
+            while k1 < m and comp[k1]:
+                k1 += 1
+            if k1 == k0:
+                continue
+            prev = np.vstack([ap[None, :], a0[k0:k1 - 1]])
+            I = integral + np.cumsum(0.5 * dt * (prev + a0[k0:k1]), axis=0)
+            S = (V[k0:k1] - v0) - I
+            u = -Fp[k0:k1]
+            if self._switch:
+                nrm = np.maximum(np.sqrt((S * S).sum(axis=1)), cfg.phi)
+                u = u - cfg.rho * S / nrm[:, None]
+            un = np.sqrt((u * u).sum(axis=1))
+            big_u = un > cfg.u_max
+            u[big_u] *= (cfg.u_max / un[big_u])[:, None]
+            uc[k0:k1], sig[k0:k1] = u, S
+            if k1 == m:  # still engaged at the end of the run
+                self._v0, self._int, self._a_prev = v0, I[-1], a0[k1 - 1]
+        self.compensating = bool(comp[-1])
+        if self.compensating:
+            self.u_c, self.sigma = uc[-1], sig[-1]
+        else:
+            self.u_c, self.sigma = np.zeros(3), np.zeros(3)
+            sig[~comp] = 0.0
+        sigs = [sig[k] if comp[k] else np.zeros(3) for k in range(m)]
+        self._v_prev, self._a0_prev = V[-1].copy(), a0[-1]
+        return comp, before, uc, sigs
 
     def _control_many(self, Xm: np.ndarray, refs) -> np.ndarray:
         """Eq. 5 for each sample (``VehicleModel.control`` on arrays)."""

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mavguard.config import GuardConfig
-from mavguard.estimation.engine import Engine
+from mavguard.estimation.engine import FORWARDED, Engine
 from mavguard.paths import shipped
 from mavguard.sim import guard_for, run_arm
 from sitl_mock.scenario import load_scenario
@@ -17,16 +17,20 @@ def recorded_calls(name, plant, config, arm, rate=50.0, noise=False):
     sc = load_scenario(name)
     g = guard_for(sc, GuardConfig.load(str(shipped(config))), noise, rate)
     calls = []
-    orig = Engine.step
+    step, fwd = Engine.step, Engine.forwarded
 
     def spy(self, t, p, v, ref, att=None):
         calls.append((t, tuple(p), tuple(v), ref, att))
-        return orig(self, t, p, v, ref, att)
-    Engine.step = spy
+        return step(self, t, p, v, ref, att)
+
+    def spy_fwd(self, ref):
+        calls.append((FORWARDED, ref))
+        return fwd(self, ref)
+    Engine.step, Engine.forwarded = spy, spy_fwd
     try:
         run_arm(sc, g, GAINS, arm, plant, rate, noise)
     finally:
-        Engine.step = orig
+        Engine.step, Engine.forwarded = step, fwd
     return g, calls
 
 
@@ -41,7 +45,13 @@ def test_run_matches_step_by_step(name, plant, config, arm):
     rng = np.random.default_rng(30)
     # make the log messy: jitter, a dropped stretch, a reboot, missing attitude
     messy = []
-    for k, (t, p, v, ref, att) in enumerate(calls):
+    k = -1
+    for c in calls:
+        if c[0] is FORWARDED:
+            messy.append(c)
+            continue
+        k += 1
+        t, p, v, ref, att = c
         if 600 <= k < 620:
             continue
         if k % 97 == 0:
@@ -53,7 +63,12 @@ def test_run_matches_step_by_step(name, plant, config, arm):
     compensation = {"compensation": "estimate"}.get(arm, arm)
     a = Engine(g.engine_config(GAINS, compensation=compensation))
     b = Engine(g.engine_config(GAINS, compensation=compensation))
-    seq = [a.step(*c) for c in messy]
+    seq = []
+    for c in messy:
+        if c[0] is FORWARDED:
+            a.forwarded(c[1])
+        else:
+            seq.append(a.step(*c))
     fast = b.run(messy)
     assert [(o.t, o.flag, o.compensated, o.restarted) for o in seq] == \
            [(o.t, o.flag, o.compensated, o.restarted) for o in fast]
