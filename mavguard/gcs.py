@@ -106,12 +106,14 @@ class FlightLog:
     statustext: list = field(default_factory=list)  # (t_vehicle, severity, text, sysid, compid)
     modes: list = field(default_factory=list)  # (t_vehicle, armed, custom_mode)
     in_mode_at: Optional[float] = None  # vehicle time the setpoint mode was seen
+    longest_gap: float = 0.0  # wall s between two setpoints sent (a stall of this process)
     autopilot: Optional[int] = None
     wall: float = 0.0
     speed: float = 1.0
 
     def as_dict(self) -> dict:
         return {"samples": len(self.samples), "setpoints": len(self.setpoints),
+                "longest_setpoint_gap_s": round(self.longest_gap, 4),
                 "statustext": [list(s) for s in self.statustext], "in_mode_at": self.in_mode_at,
                 "autopilot": self.autopilot, "wall_s": self.wall, "speed": self.speed}
 
@@ -267,6 +269,7 @@ class ScriptedGcs:
         next_cmd = None
         next_t: Optional[float] = None
         sent = 0
+        last_send = None
         fd = self.link.fileno()
         while True:
             wall = time.monotonic()
@@ -290,6 +293,9 @@ class ScriptedGcs:
                         next_t = math.floor(tv * self.rate) / self.rate
                     p, v, a = trajectory(next_t)
                     self.setpoint(next_t, p, v, a)
+                    if last_send is not None and wall - last_send > self.log.longest_gap:
+                        self.log.longest_gap = wall - last_send
+                    last_send = wall
                     self.log.setpoints.append((next_t, p, v, a))
                     sent += 1
                     next_t += period

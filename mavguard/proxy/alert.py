@@ -1,6 +1,8 @@
 """Alert: tell the operator.  A STATUSTEXT to the GCS and a structured log line.
 
-On every flag transition (the detector's verdict, or its "compensated" sub-state)
+On every flag transition (the detector's verdict, or its "compensated" sub-state;
+not during the detector's warm-up after a start, a pause or an engine restart, when
+it has no verdict)
 it logs one JSON line on stderr and sends a STATUSTEXT to the GCS from the
 vehicle's system id (component ``--compid``, the guard), so the GCS shows it as the
 vehicle's message.  Severity by flag:
@@ -71,8 +73,9 @@ class _Bucket:
 
 
 class AlertStage:
-    def __init__(self, statustext: bool = True):
+    def __init__(self, statustext: bool = True, warmup: float = 1.0):
         self.statustext = statustext
+        self.warmup = warmup  # the detector's warm-up: no verdict to report during it
         self.guard = None
         self._buckets: dict = {}
         self._pending: dict = {}  # sysid -> (text, severity) of the newest flag state not yet sent
@@ -95,6 +98,10 @@ class AlertStage:
                 self.guard.counters["statustext_sent"] += 1
 
     def estimate(self, v, out, smp) -> None:
+        if out.restarted:
+            v.started_t = out.t
+        if v.started_t is not None and out.t - v.started_t < self.warmup:
+            return  # warming up (after a start, a pause or a restart): no verdict yet
         key = (out.flag, out.compensated)
         if key == v.flag_key:
             return

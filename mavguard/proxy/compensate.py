@@ -136,3 +136,4 @@ class CompensateStage:
             *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
         if self.guard.send(VEHICLE, msg) is not None:
             self.refreshes += 1
+            v.engine.forwarded(fwd)  # in force at the vehicle from now on

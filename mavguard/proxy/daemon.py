@@ -179,7 +179,8 @@ def build(args, log=None):
     compensate = CompensateStage(args.mode == "compensate", key, refresh=not args.no_refresh)
     stages = [DetectStage(make_engine, args.mode), compensate,
               TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
-              AlertStage(statustext=not args.no_statustext), StatusStage(args.status_interval)]
+              AlertStage(statustext=not args.no_statustext, warmup=cfg.detector.warmup),
+              StatusStage(args.status_interval)]
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
@@ -249,7 +250,10 @@ def summary(fwd, guard, record, reason: str, wall: float) -> dict:
     flags = [] if alert is None else [
         {"sysid": s, "t": round(t, 4), "flag": f, "compensated": c} for s, t, f, c in alert.transitions[-500:]]
     return {"event": "stopped", "program": PROGRAM, "reason": reason, "wall_s": round(wall, 3),
-            "mode": guard.opts.mode, "frames": fwd.stats(), "guard": dict(guard.counters),
+            "mode": guard.opts.mode, "frames": fwd.stats(),
+            "guard": {**guard.counters, "longest_batch_ms": round(1e3 * guard.longest_batch[0], 3),
+                      "longest_batch_entries": guard.longest_batch[1],
+                      "longest_loop_gap_ms": round(1e3 * fwd.longest_gap, 3)},
             "vehicles": {str(k): v.summary() for k, v in guard.vehicles.items()},
             "flags": flags, "recording": {} if record is None else record.counts(),
             "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}

@@ -12,15 +12,18 @@ Otherwise it pauses; when the conditions hold again it restarts cleanly (its
 warm-up covers the transient).  A vehicle reboot (time_boot_ms going back) restarts
 it too (the engine itself also restarts on a step back or a gap > 1 s).
 
-Fail-open: in compensate mode the engine's model includes its own correction (it
-assumes the vehicle received the corrected setpoint).  Whenever the correction
-cannot be delivered -- the engine raised, it fell behind by more than
-``max_behind`` vehicle seconds, the stages stalled, a signed setpoint could not be
-re-signed -- the vehicle goes fail-open: the hot path forwards the GCS's setpoints
-unchanged, this stage swaps in a monitor-mode engine (restarted: no correction in
-its model) and the alert stage says so.  After ``recover_after`` wall seconds of
-healthy estimation the compensating engine comes back (restarted).  Three errors
-within 10 s switch estimation off for 5 s.
+What the vehicle is sent: every setpoint forwarded (rewritten or not) and every
+refresh the guard sends itself is reported to the engine (``Engine.forwarded``), in
+arrival order with the samples, so its observers expect what the vehicle really got.
+
+Fail-open: whenever the correction cannot be trusted or delivered -- the engine
+raised, it fell behind by more than ``max_behind`` vehicle seconds, the stages
+stalled, a signed setpoint could not be re-signed -- the vehicle goes fail-open: the
+hot path forwards the GCS's setpoints unchanged (and the engine hears that through
+``forwarded``, so its model stays true), and the alert stage says so.  After
+``recover_after`` wall seconds of healthy estimation compensation resumes.  An
+engine that raised is replaced by a fresh one; three errors within 10 s switch
+estimation off for 5 s.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from typing import Callable
 
 import numpy as np
 
-from .vehicle import VehicleState
+from .vehicle import VehicleState, interpret_setpoint
 
 __all__ = ["DetectStage"]
 
@@ -64,13 +67,23 @@ class DetectStage:
             v.pause_reason = reason
             v.out = None  # nothing to compensate with while paused
 
+    # -- what the vehicle is sent ------------------------------------------------------
+    def forwarded(self, v: VehicleState, sp, rewritten: bool, wall: float) -> None:
+        """Every setpoint that went to the vehicle (the GCS's, as forwarded): the engine's
+        observers expect the vehicle to execute what it was actually sent (Engine.forwarded),
+        so a correction that was not delivered is never assumed delivered."""
+        ref, _ = interpret_setpoint(sp, v.autopilot)
+        if ref is not None and v.engine is not None:
+            try:
+                v.engine.forwarded(ref)
+            except Exception as exc:  # noqa: BLE001 - the estimator must never take the link down
+                self._error(v, exc, self.guard.clock())
+
     # -- the sample -------------------------------------------------------------------
     def sample(self, v: VehicleState, smp) -> None:
         g = self.guard
         opts = g.opts
         now = g.clock()
-        if v.fail_open is not None and v.engine_mode == "compensate":
-            self._set_engine(v, "monitor")  # a model without the correction it cannot deliver
         reason = None
         if now < v.disabled_until:
             reason = "estimator off after repeated errors"
@@ -88,14 +101,15 @@ class DetectStage:
                 v.engine.restart()
             v.active = True
             v.pause_reason = None
+            v.started_t = smp.t
             g.event("estimator_running", f"estimator running ({v.engine_mode})", "info", v)
         # behind? the age of the sample, in vehicle time, when its processing starts
         age = (now - smp.wall) * v.clock.speed
         if age > opts.max_behind and v.engine_mode == "compensate":
-            g.fail_open(v, f"estimator {age * 1000:.0f} ms behind the telemetry")
-            g._take_notices()
-            self._set_engine(v, "monitor")
-            v.active = True
+            v.healthy_since = None
+            if v.fail_open is None:
+                g.fail_open(v, f"estimator {age * 1000:.0f} ms behind the telemetry")
+                g._take_notices()
         att = smp.attitude if g.use_attitude else None
         t0 = time.perf_counter()
         try:
@@ -118,12 +132,14 @@ class DetectStage:
         self._errors[v.sysid] = errs
         g.log({"event": "estimator_error", "sysid": v.sysid, "t_vehicle": v.clock.t, "error": repr(exc)})
         if self.mode == "compensate":
-            g.fail_open(v, f"estimator error: {type(exc).__name__}")
-            g._take_notices()
+            v.healthy_since = None
+            if v.fail_open is None:
+                g.fail_open(v, f"estimator error: {type(exc).__name__}")
+                g._take_notices()
         else:
             g.event("estimator_error", f"mavguard: estimator error {type(exc).__name__}", "error", v,
                     statustext=True, error=repr(exc))
-        self._set_engine(v, "monitor")
+        self._set_engine(v, self.mode)  # its state may be broken: a fresh one (warm-up again)
         if len(errs) >= 3:
             v.disabled_until = now + 5.0
             self._errors[v.sysid] = []
@@ -141,7 +157,6 @@ class DetectStage:
             return  # the GCS signs its setpoints and the guard has no key: nothing to resume
         if now - v.healthy_since >= g.opts.recover_after and not g.stalled(now):
             reason = v.fail_open
-            self._set_engine(v, "compensate")
             v.fail_open = None
             v.fail_open_since = None
             v.healthy_since = None

@@ -95,7 +95,7 @@ class GuardOptions:
     max_queue: int = 20000  # entries waiting for the stages; beyond: dropped, fail-open
     ref_timeout: float = 1.0  # vehicle s without a setpoint: the reference stopped
     attitude_wait: float = 0.002  # wall s to wait for the ATTITUDE of a sample's time
-    recover_after: float = 3.0  # wall s of healthy estimation before compensation resumes
+    recover_after: float = 1.0  # wall s of healthy estimation before compensation resumes
     alert_interval: float = 1.0  # wall s between STATUSTEXTs (burst of 3)
     status_interval: float = 1.0  # wall s between status lines (0: none)
     tick_interval: float = 0.1
@@ -144,6 +144,7 @@ class Guard:
         self._waiting: dict[int, Sample] = {}  # samples waiting for their ATTITUDE
         self._wait_deadline: dict[int, float] = {}
         self.busy_since: Optional[float] = None
+        self.longest_batch = (0.0, 0)  # (wall s, entries): the longest the stages took at once
         self.overloaded = False
         self.counters = {"entries": 0, "entries_dropped": 0, "decode_errors": 0, "stage_errors": 0,
                          "fail_open_events": 0, "guard_frames_to_vehicle": 0,
@@ -260,7 +261,7 @@ class Guard:
     # -- the event stream ---------------------------------------------------------------
     def process(self, batch) -> None:
         """Handle a batch of entries from the forwarding loop (arrival order)."""
-        self.busy_since = self.clock()
+        t_start = self.busy_since = self.clock()
         try:
             self._take_notices()
             pending: dict[int, Sample] = {}
@@ -280,6 +281,9 @@ class Guard:
             self._run_waiting(now)
         finally:
             self.busy_since = None
+            took = self.clock() - t_start
+            if took > self.longest_batch[0]:
+                self.longest_batch = (took, len(batch))
 
     def next_deadline(self) -> Optional[float]:
         return min(self._wait_deadline.values()) if self._wait_deadline else None

@@ -12,7 +12,8 @@ Everything else -- decoding, the estimator, alerts, recording, status -- runs in
 
 * ``"inline"`` (default): in the forwarding thread, but only once the link has been
   quiet for ``idle_gap`` (200 us) -- so a burst of telemetry is forwarded before the
-  estimator starts -- or when the oldest entry has waited ``max_defer`` (2 ms).  A
+  estimator starts -- or when a telemetry sample has waited ``sample_defer`` (300 us;
+  the estimate and its correction must not lag), or any entry ``max_defer`` (2 ms).  A
   datagram that arrives while a stage runs (an estimator step: ~0.2-0.3 ms, at 50 Hz
   about 1 % of the time) waits for it.
 * ``"thread"``: a worker thread takes the queued entries in batches
@@ -68,7 +69,7 @@ class Forwarder:
     def __init__(self, gcs, vehicle, guard: Guard, compensate=None, *, pipeline: str = "inline",
                  recording: bool = False, max_queue: int = 20000, switch_interval: float = 2e-4,
                  tick_interval: float = 0.1, batch: int = 64, idle_gap: float = 2e-4,
-                 max_defer: float = 2e-3):
+                 max_defer: float = 2e-3, sample_defer: float = 3e-4):
         if pipeline not in PIPELINES:
             raise ValueError(f"pipeline must be one of {PIPELINES}")
         self.gcs = gcs
@@ -83,7 +84,10 @@ class Forwarder:
         self.batch = batch
         self.idle_gap = idle_gap
         self.max_defer = max_defer
+        self.sample_defer = sample_defer
         self._inline_first = 0.0
+        self._sample_at: Optional[float] = None
+        self.longest_gap = 0.0  # wall s: the longest the loop was away from its sockets  # a telemetry sample waits for the estimator since
         self.frames_gcs = 0
         self.frames_vehicle = 0
         self.datagrams_gcs = 0
@@ -195,8 +199,11 @@ class Forwarder:
             for it in items:
                 if type(it) is Frame:
                     n += 1
-                    if not want and it.msgid in interest:
+                    mid = it.msgid
+                    if mid in interest:
                         want = True
+                        if mid == _MSG_LPN and self._sample_at is None:
+                            self._sample_at = now
                 else:
                     self.garbage_bytes += it.end - it.offset
             self.frames_vehicle += n
@@ -274,8 +281,8 @@ class Forwarder:
             self._worker.start()
         next_tick = start + self.tick_interval
         from_gcs, from_vehicle = self._from_gcs, self._from_vehicle
-        gap, defer = self.idle_gap, self.max_defer
-        last_rx = start
+        gap, defer, sdefer = self.idle_gap, self.max_defer, self.sample_defer
+        last_rx = t_back = start
         _select = select.select
         try:
             while not stop:
@@ -285,17 +292,24 @@ class Forwarder:
                     break
                 if inline:
                     if self._inline:
-                        # the stages wait for a quiet moment (a burst passes first), at most ``defer``
-                        timeout = max(0.0, min(last_rx + gap, self._inline_first + defer) - now)
+                        # the stages wait for a quiet moment (a burst passes first), at most ``defer``,
+                        # or ``sdefer`` when a telemetry sample waits for the estimator
+                        due = min(last_rx + gap, self._inline_first + defer)
+                        if self._sample_at is not None:
+                            due = min(due, self._sample_at + sdefer)
+                        timeout = max(0.0, due - now)
                     else:
                         dl = g.next_deadline()
                         timeout = max(0.0, (next_tick if dl is None else min(next_tick, dl)) - now)
                 else:
                     timeout = 0.2
+                if now - t_back > self.longest_gap:
+                    self.longest_gap = now - t_back  # select return -> next select: the loop's work
                 try:
                     ready, _, _ = _select(fds, (), (), timeout)
                 except InterruptedError:
                     continue
+                t_back = time.monotonic()
                 if ready:
                     for fd in ready:
                         if fd == vfd:
@@ -315,9 +329,11 @@ class Forwarder:
                 if inline:
                     now = time.monotonic()
                     pending = self._inline
+                    sa = self._sample_at
                     if pending and (now - last_rx >= gap or now - self._inline_first >= defer
-                                    or len(pending) >= 512):
+                                    or (sa is not None and now - sa >= sdefer) or len(pending) >= 512):
                         self._inline = []
+                        self._sample_at = None
                         g.process(pending)
                     elif not pending:
                         g.idle(now)

@@ -128,17 +128,17 @@ def interpret_setpoint(sp: SetPositionTargetLocalNed, autopilot: Optional[int]) 
     if has_p:
         if not _finite(sp.x, sp.y, sp.z):
             return None, "non-finite position"
-        p = np.array((sp.x, sp.y, sp.z))
+        p = np.array((sp.x, sp.y, sp.z), dtype=float)
     if has_v:
         if not _finite(sp.vx, sp.vy, sp.vz):
             return None, "non-finite velocity"
-        v = np.array((sp.vx, sp.vy, sp.vz))
+        v = np.array((sp.vx, sp.vy, sp.vz), dtype=float)
     if has_a:
         if not _finite(sp.afx, sp.afy, sp.afz):
             return None, "non-finite acceleration"
-        a = np.array((sp.afx, sp.afy, sp.afz))
+        a = np.array((sp.afx, sp.afy, sp.afz), dtype=float)
     yaw = None if m & _YAW or not math.isfinite(sp.yaw) else float(sp.yaw)
-    return Reference(p, v, a, yaw), "ok"
+    return Reference.trusted(p, v, a, yaw), "ok"  # checked above: finite float 3-arrays
 
 
 class VehicleClock:
@@ -243,6 +243,7 @@ class VehicleState:
     last_sample_t: Optional[float] = None
     # estimator bookkeeping
     active: bool = False  # the engine is being stepped
+    started_t: Optional[float] = None  # vehicle time the engine (re)started: its warm-up runs from here
     pause_reason: Optional[str] = "no telemetry yet"
     out: object = None  # last engine Output
     flag_key: Optional[tuple] = None

@@ -31,10 +31,14 @@ class FakeEngine:
         self.restarts = 0
         self.compensating = False
         self.calls = []
+        self.sent = []
 
     def restart(self):
         self.restarts += 1
         self.t = None
+
+    def forwarded(self, ref):
+        self.sent.append(ref)
 
     def step(self, t, p, v, ref, attitude=None):
         self.calls.append((t, tuple(p), ref, attitude))
@@ -209,11 +213,24 @@ def test_flag_transitions_become_statustext_by_severity_and_rate_limited():
     assert texts[0][:2] == (4, "mavguard: attack compensated |F|=2.3")
     assert all(t[2:] == (1, 191) for t in texts)
     flags = [e["flag"] for e in h.events("flag")]
-    assert flags == [0, 1, 0, 2, 3, 1]  # every transition is logged
+    assert flags == [1, 0, 2, 3, 1]  # every transition after the 1 s warm-up is logged
     h.clock.t += 1.0
     h.guard.tick(h.clock.t)
     later = [m.text for d, m in h.decoded_outbox() if m.get_type() == "STATUSTEXT"]
     assert later == ["mavguard: ATTACK on setpoints |F|=0.0"]  # the newest state, not the skipped ones
+
+
+def test_no_verdict_during_the_warm_up_after_a_pause():
+    h, _, _ = make("monitor", schedule=[(1.0, 1, False)])
+    h.from_vehicle(heartbeat())
+    fly(h, 1.0, 2.5)
+    assert [e["flag"] for e in h.events("flag")] == [1]
+    h.from_vehicle(heartbeat(custom_mode=PX4_HOLD))  # leaves OFFBOARD: paused
+    fly(h, 2.5, 3.0)
+    h.from_vehicle(heartbeat())
+    fly(h, 3.0, 3.9)  # restarted: warming up, nothing reported
+    assert [e["flag"] for e in h.events("flag")] == [1]
+    assert h.guard.vehicles[1].started_t == pytest.approx(3.0)
 
 
 def test_severity_table():
@@ -289,7 +306,7 @@ def test_signed_setpoint_without_key_goes_unchanged_and_fails_open():
     v = h.guard.vehicles[1]
     assert v.fail_open and "signing-key" in v.fail_open
     fly(h, 1.2, 1.3)
-    assert v.engine_mode == "monitor"  # the model no longer assumes its correction arrives
+    assert _rewrite(comp, h, _signed_setpoint(6))[1] is None and v.fail_open  # stays open while signed
     ev = h.events("fail_open")
     assert ev and ev[0]["severity"] == 2
     texts = [m.text for d, m in h.decoded_outbox() if d == GCS and m.get_type() == "STATUSTEXT"]
@@ -326,6 +343,7 @@ def test_unsigned_telemetry_is_not_used_when_a_key_is_set():
 
 def test_engine_error_fails_open_and_recovers():
     h, comp, engines = make("compensate", schedule=[(1.0, 1, True)], fail_at=1.1, recover_after=0.05)
+    # (the fresh engine warms up from its start again: the schedule is absolute, so it compensates)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.12)
     v = h.guard.vehicles[1]
@@ -369,3 +387,14 @@ def test_a_stage_that_raises_does_not_stop_the_others():
     assert len(engines[0].calls) == 10
     assert h.guard.counters["stage_errors"] == 10
     assert len(h.events("stage_error")) == 1
+
+
+def test_the_engine_hears_what_the_vehicle_was_sent():
+    h, comp, engines = make("compensate", schedule=[(1.0, 1, True)], refresh=False)
+    h.from_vehicle(heartbeat())
+    fly(h, 1.0, 1.2)
+    _, new = _rewrite(comp, h, setpoint(seq=9))
+    h.from_gcs(setpoint(seq=9), replaced=new)
+    np.testing.assert_allclose(engines[-1].sent[-1].acceleration, [1.0, -2.0, 0.5], rtol=1e-6)
+    h.from_gcs(setpoint(seq=10))  # forwarded unchanged (fail-open, a signed frame): so it is reported
+    np.testing.assert_array_equal(engines[-1].sent[-1].acceleration, [0.0, 0.0, 0.0])
