@@ -4,6 +4,7 @@
     mavguard design    synthesise the observer gains (LMIs, cvxpy) into a gains file
     mavguard identify  identify the vehicle's response lag from a step response
     mavguard proxy     the guard as a UDP proxy between a GCS and a vehicle
+    mavguard demo      fly the paper's circle through attacker and guard, monitoring then compensating
     mavguard replay    a recorded .tlog or MCAP through the same detector, offline
 
 A user mistake (a bad file, a bad option) prints one line on stderr and exits 2;
@@ -290,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .proxy.daemon import add_parser as _add_proxy  # mavguard proxy (mavguard/proxy/)
     _add_proxy(sub)
+    from .demo import add_parser as _add_demo  # mavguard demo (mavguard/demo.py)
+    _add_demo(sub)
     from .replay.cli import add_parser as _add_replay  # mavguard replay (mavguard/replay/)
     _add_replay(sub)
     return p
