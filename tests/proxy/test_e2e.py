@@ -245,3 +245,27 @@ def test_mavsdk_offboard_circle_through_guard_and_attacker(mode, tmp_path):
         assert err.mean() >= 1.0
     else:
         assert err.mean() <= 0.05
+
+
+KEY_HEX = "42" * 32
+
+
+def test_signed_link_guard_verifies_telemetry_and_resigns_its_rewrites(tmp_path):
+    """MAVLink 2 signing end to end: the vehicle signs and accepts only signed frames; the
+    GCS signs; the attacker here has the key too (the worst case), so only the guard's
+    estimate stands between it and the vehicle: the guard verifies the telemetry it
+    estimates on, re-signs the setpoints it rewrites, signs its own frames."""
+    st = start_stack(scenario="paper-bias", speed=SPEED, mode="compensate", work_dir=tmp_path,
+                     signing_key=KEY_HEX, attacker_kwargs={"signing_key": KEY_HEX})
+    st.scenario.duration = 12.0
+    res = fly_scenario(st, gcs_kwargs={"signing_key": bytes.fromhex(KEY_HEX)})
+    v = res["guard"]["vehicles"]["1"]
+    c = st.final["vehicle"]["counters"]
+    print(f"\nsigned link: flags {[(f['tau'], f['flag']) for f in res['flags']]}, Y_p 5-12 s "
+          f"{res['metrics']['mae_p']:.4f} m; vehicle: {c['setpoints']} setpoints accepted, unsigned "
+          f"{c['unsigned']}, bad signature {c['bad_signature']}; guard: {v['rewritten']} rewritten, "
+          f"unverified telemetry {v['unverified_telemetry']}")
+    assert res["sequence"] == [0, 1]
+    assert v["unverified_telemetry"] == 0 and v["rewritten"] > 100 and v["fail_open"] is None
+    assert c["unsigned"] == 0 and c["bad_signature"] == 0 and c["setpoints_rejected"] == 0
+    assert res["metrics"]["mae_p"] <= 0.05
