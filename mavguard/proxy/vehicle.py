@@ -59,6 +59,7 @@ _POS, _VEL, _ACC, _FORCE, _YAW = 0x007, 0x038, 0x1C0, 0x200, 0x400
 
 PX4_MAIN_MODES = {1: "manual", 2: "altctl", 3: "posctl", 4: "auto", 5: "acro", 6: "offboard",
                   7: "stabilized", 8: "rattitude", 9: "termination"}
+PX4_AUTO_SUBMODES = {1: "ready", 2: "takeoff", 3: "loiter", 4: "mission", 5: "rtl", 6: "land", 8: "follow"}
 COPTER_MODES = {0: "stabilize", 1: "acro", 2: "alt_hold", 3: "auto", 4: "guided", 5: "loiter", 6: "rtl",
                 7: "circle", 9: "land", 16: "poshold", 17: "brake", 20: "guided_nogps"}
 
@@ -71,7 +72,9 @@ def mode_name(autopilot: Optional[int], mav_type: Optional[int], custom_mode: Op
     if custom_mode is None:
         return "unknown"
     if autopilot == AUTOPILOT_PX4:
-        return PX4_MAIN_MODES.get((custom_mode >> 16) & 0xFF, f"px4:{custom_mode:#x}")
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        name = PX4_MAIN_MODES.get(main, f"px4:{custom_mode:#x}")
+        return f"{name}.{PX4_AUTO_SUBMODES.get(sub, sub)}" if main == 4 else name
     if autopilot == AUTOPILOT_ARDUPILOT:
         if mav_type in COPTER_TYPES:
             return COPTER_MODES.get(custom_mode, f"mode {custom_mode}")

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from pymavlink import mavutil
 
 from mavguard.recording import iter_mcap_records
-from mavguard.testing import fly_scenario, start_stack
+from mavguard.testing import fly_scenario, mavguard_stack, start_stack  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.slow
 
@@ -213,14 +213,14 @@ async def mavsdk_circle(url: str, lead, t_end: float) -> dict:
 
 
 @pytest.mark.parametrize("mode", ["monitor", "compensate"])
-def test_mavsdk_offboard_circle_through_guard_and_attacker(mode, tmp_path):
+def test_mavsdk_offboard_circle_through_guard_and_attacker(mode, mavguard_stack, tmp_path):
     try:
         import mavsdk  # noqa: F401
     except ImportError as exc:
         pytest.fail(f"mavsdk cannot be imported ({exc}); pip install 'mavsdk>=4.1' (the test extra)",
                     pytrace=False)
-    st = start_stack(scenario="paper-bias", speed=MAVSDK_SPEED, mode=mode, work_dir=tmp_path,
-                     record=tmp_path / "m.mcap")
+    st = mavguard_stack(scenario="paper-bias", speed=MAVSDK_SPEED, mode=mode, work_dir=tmp_path,
+                        record=tmp_path / "m.mcap")
     t0w = time.monotonic()
     try:
         out = asyncio.run(mavsdk_circle(st.mavsdk_url, st.lead_in, st.t0 + MAVSDK_END))
@@ -250,13 +250,13 @@ def test_mavsdk_offboard_circle_through_guard_and_attacker(mode, tmp_path):
 KEY_HEX = "42" * 32
 
 
-def test_signed_link_guard_verifies_telemetry_and_resigns_its_rewrites(tmp_path):
+def test_signed_link_guard_verifies_telemetry_and_resigns_its_rewrites(mavguard_stack, tmp_path):
     """MAVLink 2 signing end to end: the vehicle signs and accepts only signed frames; the
     GCS signs; the attacker here has the key too (the worst case), so only the guard's
     estimate stands between it and the vehicle: the guard verifies the telemetry it
     estimates on, re-signs the setpoints it rewrites, signs its own frames."""
-    st = start_stack(scenario="paper-bias", speed=SPEED, mode="compensate", work_dir=tmp_path,
-                     signing_key=KEY_HEX, attacker_kwargs={"signing_key": KEY_HEX})
+    st = mavguard_stack(scenario="paper-bias", speed=SPEED, mode="compensate", work_dir=tmp_path,
+                        signing_key=KEY_HEX, attacker_kwargs={"signing_key": KEY_HEX})
     st.scenario.duration = 12.0
     res = fly_scenario(st, gcs_kwargs={"signing_key": bytes.fromhex(KEY_HEX)})
     v = res["guard"]["vehicles"]["1"]
