@@ -78,13 +78,14 @@ def _start(tmp_path, *extra):
     return p, ready, veh
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_stops_cleanly_with_valid_recordings(tmp_path, sig):
-    p, ready, veh = _start(tmp_path)
+@pytest.mark.parametrize("sig, pipeline", [(signal.SIGINT, "inline"), (signal.SIGTERM, "thread")])
+def test_signal_stops_cleanly_with_valid_recordings(tmp_path, sig, pipeline):
+    p, ready, veh = _start(tmp_path, "--pipeline", pipeline)
     try:
         assert ready["event"] == "ready" and ready["program"] == "mavguard-proxy"
         assert ready["gcs"].startswith("udpin:127.0.0.1:") and not ready["gcs"].endswith(":0")
         assert ready["pid"] == p.pid and ready["mode"] == "compensate" and ready["delivery"] == "accel"
+        assert ready["pipeline"] == pipeline
         gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         to_guard = ("127.0.0.1", int(ready["gcs"].rsplit(":", 1)[1]))
         gcs.sendto(setpoint(), to_guard)
