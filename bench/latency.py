@@ -40,14 +40,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import select
 import signal
 import socket
-import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -279,7 +278,7 @@ def start_path(name: str, ends: Ends) -> Path_:
             [sys.executable, "-m", "MAVProxy.mavproxy", f"--master=udpout:127.0.0.1:{ends.veh_port}",
              f"--out=udpin:127.0.0.1:{port}", "--daemon", "--non-interactive", "--default-modules=",
              "--no-state", "--streamrate=-1"],
-            cwd="/tmp" if os.path.isdir("/tmp") else None, stdin=subprocess.DEVNULL,
+            cwd=tempfile.gettempdir(), stdin=subprocess.DEVNULL,  # MAVProxy writes files in its cwd
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         time.sleep(0.5)
         _pin_all(proc.pid, FORWARDER_CPUS)

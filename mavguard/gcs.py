@@ -36,8 +36,6 @@ from pymavlink.dialects.v20 import ardupilotmega as _m
 from mavguard.protocol import (
     Frame,
     Heartbeat,
-    LocalPositionNed,
-    Statustext,
     command_long,
     decode,
     encode_message,

@@ -41,7 +41,7 @@ from typing import Optional
 
 from mavguard.protocol import Frame, join, split
 
-from .guard import GCS, GCS_INTEREST, VEHICLE, VEHICLE_INTEREST, Guard
+from .guard import GCS, VEHICLE, VEHICLE_INTEREST, Guard
 
 __all__ = ["Forwarder", "StopFlag", "PIPELINES"]
 

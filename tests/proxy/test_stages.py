@@ -1,12 +1,9 @@
 """The stages driven without sockets: entries in, outbox / log lines / state out."""
 
-import json
-import math
 import time
 
 import numpy as np
 import pytest
-from pymavlink.dialects.v20 import ardupilotmega as M
 
 from mavguard.estimation.engine import Output
 from mavguard.protocol import Frame, decode, mavlink_timestamp, sign_frame, signature_valid, split
@@ -16,7 +13,7 @@ from mavguard.proxy.detect import DetectStage
 from mavguard.proxy.guard import GCS, VEHICLE
 from mavguard.proxy.telemetry import TelemetryStage
 
-from .helpers import PX4_HOLD, PX4_OFFBOARD, Clock, Harness, attitude, heartbeat, lpn, setpoint
+from .helpers import PX4_HOLD, PX4_OFFBOARD, Harness, attitude, heartbeat, lpn, setpoint
 
 
 class FakeEngine:
