@@ -1,11 +1,10 @@
 """The in-process reproduction against the acceptance figures (mavguard sim).
 
 Every run is the full closed loop: plant at 500 Hz, guard at the telemetry rate,
-attacker between them.  Tracking figures are taken over the attack-only phase
-(from onset to the next event): in the paper's sequences an AUD joins the attack
-later, and the AUD's position-row component (D_p dd, outside span(B)) is a
-tracking error no input-channel controller removes; Tables 6 and 7, the paper's
-tracking figures, have no AUD.
+attacker between them.  The strict tracking figures are taken over the attack-only
+phase (from onset to the next event), the setting of the paper's Tables 6 and 7;
+the whole sequences (with the AUD joining) are checked against the looser bounds
+the real stack is held to.
 """
 
 import functools
@@ -99,6 +98,16 @@ def test_tracking_from_onset_at_50hz(name, plant):
     assert ismsc <= LIMITS[(plant, name)], ismsc
     assert none >= 1.0
     assert ismsc <= comp <= none
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,limit", [("paper-bias", 0.05), ("paper-hybrid", 0.1)])
+def test_rigid_body_from_onset_over_the_whole_sequence(name, limit):
+    """With the AUD joining at 15 s: the guard also cancels the AUD's component outside
+    span(B) while it compensates (the UIO measures it), so the whole sequence holds."""
+    doc = run(name, "rigid-body")
+    assert doc["metrics"]["ismsc"]["mae_p"] <= limit
+    assert doc["metrics"]["none"]["mae_p"] >= 1.0
 
 
 @pytest.mark.slow

@@ -77,6 +77,10 @@ class EngineConfig:
     u_max: float = 40.0  # limit on |u_c| [m/s^2]
     latency: float = 0.0  # guard -> vehicle setpoint latency to predict across [s]
     predict: str = "full"  # extrapolate the lag-aware estimate across the hold: full | harmonic | none
+    # While compensating, also cancel the AUD's component outside span(B), which the
+    # UIO measures (its error settles at -(RA - L)^-1 R D dd): a velocity-setpoint shift
+    # of -D_p dd, delivered as the equivalent acceleration kv (RA - L)_p x_tilde.
+    aud_compensation: bool = True
     sigma_p: float = 0.0  # telemetry noise, position [m] (1 sigma)
     sigma_v: float = 0.0  # telemetry noise, velocity [m/s]
     noise_k: float = 4.0  # noise bound = noise_k * sigma in the interval observer
@@ -194,6 +198,9 @@ class Engine:
         self.compensating = False
         self.sigma = np.zeros(3)
         self._switch = config.compensation == "ismsc" and config.rho > 0
+        # d_p (the AUD's position-row part, D_p dd) from the UIO error at rest: the
+        # position rows of R D dd = -(RA - L) x_tilde.  Its correction is kv (RA - L)_p x_tilde.
+        self._aud_gain = (self.model.kv[:, None] * self.uio.M[:3, :]) if config.aud_compensation else None
         self._xy: dict = {}
 
     # -- the stacked system ---------------------------------------------------------
@@ -376,7 +383,7 @@ class Engine:
         r = float((np.maximum(x - upper, lower - x) - self.n_bar).max())
         e_p = x[:3] - ref.position if ref.position is not None else np.zeros(3)
         flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
-        self._compensate(dt, x, a0, F_hat)
+        self._compensate(dt, x, a0, F_hat, x_tilde)
         self._w = w  # forwarded() moves its command part when a new setpoint goes out
         self._x = x
         out = Output(t, flag, self.detector.compensated, self.compensating, F_hat, self.u_c,
@@ -518,7 +525,7 @@ class Engine:
         Fh = Fh[:m]
         Fpred = self._predicted_many(Xs[:m], key * 1e-6)
         flags, ev, att, ep_f = det.update_many(key * 1e-6, EP, x_tilde, r)
-        comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm[:m], a0, Fh, Fpred, ev, att)
+        comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm[:m], a0, Fh, Fpred, ev, att, x_tilde)
         eps = det.thresholds["eps"]
         for k in range(m):
             compd = bool(att[k] and comp_before[k] and ep_f[k] <= eps)
@@ -552,7 +559,7 @@ class Engine:
             f = f + Xs[:, ih] * np.cos(w * tau) + Xs[:, ihd] / w * np.sin(w * tau)
         return f
 
-    def _compensate_many(self, dt, Xm, a0, Fh, Fpred, ev, att):
+    def _compensate_many(self, dt, Xm, a0, Fh, Fpred, ev, att, x_tilde):
         """``_compensate`` over a run: engagement from the detector's evidence, then the
         ISMSC of each engaged stretch on the arrays (sigma by a trapezoid cumulative sum)."""
         cfg = self.cfg
@@ -569,6 +576,9 @@ class Engine:
         th = cfg.engage_threshold
         big = np.any(np.abs(Fh) > th, axis=1)
         evidence = np.asarray(ev) | np.asarray(att) | big
+        u_aud = x_tilde @ self._aud_gain.T if self._aud_gain is not None else None
+        if u_aud is not None:
+            a0 = a0 + u_aud  # the integrand of sigma: the command the guard means
         V = Xm[:, 3:]
         on = self.compensating
         starts = []  # (k, v0, a0_prev, integral) for each stretch that runs in this run
@@ -595,6 +605,8 @@ class Engine:
             I = integral + np.cumsum(0.5 * dt * (prev + a0[k0:k1]), axis=0)
             S = (V[k0:k1] - v0) - I
             u = -Fp[k0:k1]
+            if u_aud is not None:
+                u = u + u_aud[k0:k1]
             if self._switch:
                 nrm = np.maximum(np.sqrt((S * S).sum(axis=1)), cfg.phi)
                 u = u - cfg.rho * S / nrm[:, None]
@@ -776,7 +788,7 @@ class Engine:
             idx = self._pred_idx_cache = (iF, iFd, ih, ihd, w)
         return idx
 
-    def _compensate(self, dt: float, x, a0, F_hat) -> None:
+    def _compensate(self, dt: float, x, a0, F_hat, x_tilde) -> None:
         """Engagement and the integral sliding mode controller (Pan et al., Eq. 37-39).
 
         Error system (37), e = x - x_d, A_bar = [[0, I], [Kp, Kv]]:
@@ -807,21 +819,27 @@ class Engine:
         big = abs(F_hat[0]) > th[0] or abs(F_hat[1]) > th[1] or abs(F_hat[2]) > th[2]
         evidence = det.evidence or det.attack or big
         v = x[3:]
+        # the command the guard means the vehicle to follow: the GCS's, plus the AUD
+        # correction (integrated into sigma with it, so the ISMSC does not undo it)
+        u_aud = self._aud_gain @ x_tilde if self._aud_gain is not None else None
+        g = a0 if u_aud is None else a0 + u_aud
         if evidence and not self.compensating and det.armed:
             self.compensating = True
             self._v0 = self._v_prev if self._v_prev is not None else v
             self._int = np.zeros(3)
-            self._a_prev = self._a0_prev if self._a0_prev is not None else a0
+            self._a_prev = self._a0_prev if self._a0_prev is not None else g
         elif not evidence and self.compensating and not det.attack:
             self.compensating = False
             self.u_c = np.zeros(3)
             self.sigma = np.zeros(3)
         if self.compensating:
             # sigma = (v - v(t0)) - int u_0, trapezoid over the measured step   (38)
-            self._int = self._int + 0.5 * dt * (self._a_prev + a0)
-            self._a_prev = a0
+            self._int = self._int + 0.5 * dt * (self._a_prev + g)
+            self._a_prev = g
             self.sigma = (v - self._v0) - self._int
             u = -self._predicted_attack(dt)
+            if u_aud is not None:
+                u = u + u_aud
             if self._switch:
                 # -rho (WB)^-1 sigma / max(|sigma|, phi)   (39), WB = I
                 sg = self.sigma
@@ -830,7 +848,7 @@ class Engine:
             if nrm > cfg.u_max:
                 u = u * (cfg.u_max / nrm)
             self.u_c = u
-        self._v_prev, self._a0_prev = v, a0
+        self._v_prev, self._a0_prev = v, g
 
     _v_prev = None
     _a0_prev = None
