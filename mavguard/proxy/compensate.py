@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
-from mavguard.protocol import RemoteProtocolError, SigningKeyRequired, decode, replace_setpoint
+from mavguard.protocol import RemoteProtocolError, SigningKeyRequired, decode, parse_frame, replace_setpoint
 from mavguard.protocol.errors import ProtocolError
 
 from .guard import VEHICLE
@@ -134,6 +134,15 @@ class CompensateStage:
         msg = _dialect.MAVLink_set_position_target_local_ned_message(
             sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
             *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
-        if self.guard.send(VEHICLE, msg) is not None:
+
+        def report(wall: float, data: bytes) -> None:
+            # in force at the vehicle from when it is sent: what the frame carries
+            # (float32), as a replay reads it back, at the time the recording stamps
+            try:
+                sent, _ = interpret_setpoint(decode(parse_frame(data)), v.autopilot)
+            except ProtocolError:
+                sent = None
+            v.engine.forwarded(fwd if sent is None else sent, v.clock.now(wall))
+
+        if self.guard.send(VEHICLE, msg, sent=report) is not None:
             self.refreshes += 1
-            v.engine.forwarded(fwd)  # in force at the vehicle from now on

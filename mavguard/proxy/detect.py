@@ -75,7 +75,7 @@ class DetectStage:
         ref, _ = interpret_setpoint(sp, v.autopilot)
         if ref is not None and v.engine is not None:
             try:
-                v.engine.forwarded(ref)
+                v.engine.forwarded(ref, v.clock.now(wall))
             except Exception as exc:  # noqa: BLE001 - the estimator must never take the link down
                 self._error(v, exc, self.guard.clock())
 

@@ -12,7 +12,7 @@ at which the loop received the datagram):
     vehicle_created(v)                       a new sysid was seen
     heartbeat(v, msg, wall)                  HEARTBEAT from the vehicle's autopilot
     command_ack(v, msg, wall)                COMMAND_ACK from the vehicle
-    state(v, msg, wall)                      every LOCAL_POSITION_NED (also the skipped ones)
+    state(v, msg, wall)                      every LOCAL_POSITION_NED
     sample(v, sample)                        the newest LOCAL_POSITION_NED, to estimate on
     estimate(v, out, sample)                 after the engine stepped (``Output``)
     reference(v, sp, ref, wall)              a GCS setpoint to this vehicle (trusted reference)
@@ -36,7 +36,6 @@ from __future__ import annotations
 import json
 import sys
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -56,6 +55,8 @@ from mavguard.protocol import (
 )
 from mavguard.protocol.errors import ProtocolError
 
+from .clock import now as clock_now
+from .clock import us_of
 from .vehicle import AUTOPILOT_INVALID, MAV_TYPE_GCS, AttitudeSample, VehicleState, interpret_setpoint
 
 __all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS"]
@@ -119,7 +120,7 @@ class Guard:
     """The stages' shared context (vehicles, identity, outbox) and the hook dispatcher."""
 
     def __init__(self, options: GuardOptions, stages: list, *, recording: bool = False,
-                 log: Optional[Callable[[str], None]] = None, clock: Callable[[], float] = time.monotonic,
+                 log: Optional[Callable[[str], None]] = None, clock: Callable[[], float] = clock_now,
                  use_attitude: bool = True):
         self.opts = options
         self.stages = list(stages)
@@ -150,6 +151,8 @@ class Guard:
                          "fail_open_events": 0, "guard_frames_to_vehicle": 0,
                          "guard_frames_to_gcs": 0, "statustext_sent": 0, "vehicles_refused": 0}
         self._lock = threading.Lock()
+        self._in_batch = False
+        self._after: list = []
         self._stage_error_logged: set = set()
 
     # -- dispatch -------------------------------------------------------------------
@@ -186,12 +189,18 @@ class Guard:
         self._seq[k] = s
         return s
 
-    def send(self, direction: int, msg, sysid: Optional[int] = None) -> Optional[bytes]:
+    def send(self, direction: int, msg, sysid: Optional[int] = None,
+             sent: Optional[Callable[[float, bytes], None]] = None) -> Optional[bytes]:
         """Queue a pymavlink message the guard originates towards the vehicle or the GCS.
 
         Towards the vehicle it comes from (``opts.sysid``, ``opts.compid``); towards the
         GCS from (the vehicle's sysid, ``opts.compid``), so a GCS shows it as a component
         of that vehicle.  Signed with the guard's key when one is given.
+
+        The frame goes out after the frames of the batch being handled (the loop
+        forwarded those before it handed them over); then it is stamped with the
+        guard's clock, recorded with that stamp and ``sent(stamp, frame)`` is called, so the
+        recording keeps the send order and a replay reads the time the stages used.
         """
         o = self.opts
         sys_ = o.sysid if direction == VEHICLE or sysid is None else sysid
@@ -203,8 +212,14 @@ class Guard:
             self.log({"event": "encode_error", "error": str(exc)})
             return None
         self.outbox.append((direction, data))
-        if self.recording:
-            self.dispatch("guard_frame", direction, data, time.time_ns())
+        if self.recording or sent is not None:
+            def stamp():
+                wall = self.clock()
+                if self.recording:
+                    self.dispatch("guard_frame", direction, data, us_of(wall) * 1000)
+                if sent is not None:
+                    sent(wall, data)
+            self.after_batch(stamp)
         self.counters["guard_frames_to_vehicle" if direction == VEHICLE else "guard_frames_to_gcs"] += 1
         self.wake()
         return data
@@ -259,27 +274,52 @@ class Guard:
         return False
 
     # -- the event stream ---------------------------------------------------------------
+    def after_batch(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` once the batch being handled is done (now, outside a batch).
+
+        The loop forwarded every entry of a batch before handing it over, and sends what
+        the stages queue in ``outbox`` after it: work that must follow the batch's
+        frames in send order (recording a frame the guard sends, telling the engine what
+        the vehicle was sent) goes here."""
+        if self._in_batch:
+            self._after.append(fn)
+        else:
+            fn()
+
     def process(self, batch) -> None:
-        """Handle a batch of entries from the forwarding loop (arrival order)."""
+        """Handle a batch of entries from the forwarding loop (arrival order).
+
+        Every decision depends on the entries and their receive times only, never on
+        when the batch is processed, so a replay of the recording (one entry at a
+        time, on the file's clock) makes the same ones: a sample waiting for its
+        ATTITUDE is estimated on as soon as that ATTITUDE is handled, or before the
+        first entry received after its deadline, or when the next sample of its
+        vehicle arrives; none is dropped.
+        """
         t_start = self.busy_since = self.clock()
+        self._in_batch = True
         try:
             self._take_notices()
-            pending: dict[int, Sample] = {}
             for entry in batch:
                 self.counters["entries"] += 1
+                wall = entry[2]
+                if self._waiting:
+                    self._run_waiting(wall)  # deadlines that passed before this entry arrived
                 if entry[0] == GCS:
                     self._from_gcs(entry)
                 else:
-                    self._from_vehicle(entry, pending)
-            now = self.clock()
-            for sysid, smp in pending.items():
-                old = self._waiting.pop(sysid, None)
-                if old is not None:
-                    self.vehicles[sysid].skipped += 1
-                self._waiting[sysid] = smp
-                self._wait_deadline.setdefault(sysid, smp.wall + self.opts.attitude_wait)
-            self._run_waiting(now)
+                    self._from_vehicle(entry)
+                if self._waiting:
+                    self._run_waiting(wall)
         finally:
+            self._in_batch = False
+            after, self._after = self._after, []
+            for fn in after:
+                try:
+                    fn()
+                except Exception as exc:  # a stage's bug must not stop the link
+                    self.counters["stage_errors"] += 1
+                    self.log({"event": "stage_error", "stage": "after_batch", "error": repr(exc)})
             self.busy_since = None
             took = self.clock() - t_start
             if took > self.longest_batch[0]:
@@ -298,11 +338,15 @@ class Guard:
                      or now >= self._wait_deadline[sysid])
             if not ready:
                 continue
-            del self._waiting[sysid]
-            del self._wait_deadline[sysid]
-            if self.use_attitude:
-                self._attach_attitude(v, smp)
-            self.dispatch("sample", v, smp)
+            self._dispatch_sample(sysid)
+
+    def _dispatch_sample(self, sysid: int) -> None:
+        smp = self._waiting.pop(sysid)
+        self._wait_deadline.pop(sysid, None)
+        v = self.vehicles[sysid]
+        if self.use_attitude:
+            self._attach_attitude(v, smp)
+        self.dispatch("sample", v, smp)
 
     def _attach_attitude(self, v: VehicleState, smp: Sample) -> None:
         cands = [a for a in (v.attitude, v.attitude_prev) if a is not None]
@@ -383,7 +427,7 @@ class Guard:
                 sent = sp
             self.dispatch("forwarded", v, sent, new is not None, wall)
 
-    def _from_vehicle(self, entry, pending: dict) -> None:
+    def _from_vehicle(self, entry) -> None:
         _, t_ns, wall, items = entry
         if self.recording:
             self.dispatch("raw", VEHICLE, t_ns, items, None)
@@ -453,10 +497,11 @@ class Guard:
             if v.ref is not None and v.ref_t is None:
                 v.ref_t = t  # a setpoint that came before the vehicle clock was known
             self.dispatch("state", v, msg, wall)
-            if sysid in pending:
-                v.skipped += 1
-            pending[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,
-                                    v.ref, v.ref_t)
+            if sysid in self._waiting:
+                self._dispatch_sample(sysid)  # the previous sample: on what it has
+            self._waiting[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,
+                                          v.ref, v.ref_t)
+            self._wait_deadline[sysid] = wall + self.opts.attitude_wait
 
     def _reboot(self, v: VehicleState, t: float, last: float) -> None:
         v.reboots += 1

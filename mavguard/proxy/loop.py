@@ -36,11 +36,11 @@ import queue
 import select
 import sys
 import threading
-import time
 from typing import Optional
 
 from mavguard.protocol import Frame, join, split
 
+from .clock import now as clock_now, now_us, seconds
 from .guard import GCS, VEHICLE, VEHICLE_INTEREST, Guard
 
 __all__ = ["Forwarder", "StopFlag", "PIPELINES"]
@@ -144,8 +144,9 @@ class Forwarder:
 
     # -- the hot path -------------------------------------------------------------------
     def _from_gcs(self) -> None:
-        now = time.monotonic()
-        t_ns = time.time_ns()
+        us = now_us()
+        now = seconds(us)
+        t_ns = us * 1000
         transform = self.compensate.transform if self.compensate is not None and self.compensate.enabled else None
         send = self.vehicle.send
         recording = self.recording
@@ -182,8 +183,9 @@ class Forwarder:
                 self._enqueue((GCS, t_ns, now, items, repl))
 
     def _from_vehicle(self) -> None:
-        now = time.monotonic()
-        t_ns = time.time_ns()
+        us = now_us()
+        now = seconds(us)
+        t_ns = us * 1000
         send = self.gcs.send
         recording = self.recording
         interest = VEHICLE_INTEREST
@@ -226,10 +228,10 @@ class Forwarder:
     def _work(self) -> None:
         g = self.guard
         q = self._q
-        next_tick = time.monotonic() + self.tick_interval
+        next_tick = clock_now() + self.tick_interval
         try:
             while True:
-                now = time.monotonic()
+                now = clock_now()
                 deadline = g.next_deadline()
                 until = next_tick if deadline is None else min(next_tick, deadline)
                 try:
@@ -253,7 +255,7 @@ class Forwarder:
                     g.process(batch)
                     if g.overloaded and q.qsize() < self.max_queue // 2:
                         g.overloaded = False
-                now = time.monotonic()
+                now = clock_now()
                 if not batch:
                     g.idle(now)
                 if now >= next_tick:
@@ -269,7 +271,7 @@ class Forwarder:
     # -- the loop ------------------------------------------------------------------------
     def run(self, stop: StopFlag, duration: Optional[float] = None) -> str:
         g = self.guard
-        start = time.monotonic()
+        start = clock_now()
         end = None if duration is None else start + duration
         gfd, vfd, wfd = self.gcs.fileno(), self.vehicle.fileno(), self._wake_r
         fds = [vfd, gfd, wfd]
@@ -286,7 +288,7 @@ class Forwarder:
         _select = select.select
         try:
             while not stop:
-                now = time.monotonic()
+                now = clock_now()
                 if end is not None and now >= end:
                     stop.set("duration")
                     break
@@ -309,7 +311,7 @@ class Forwarder:
                     ready, _, _ = _select(fds, (), (), timeout)
                 except InterruptedError:
                     continue
-                t_back = time.monotonic()
+                t_back = clock_now()
                 if ready:
                     for fd in ready:
                         if fd == vfd:
@@ -323,11 +325,11 @@ class Forwarder:
                                     pass
                             except (BlockingIOError, OSError):
                                 pass
-                    last_rx = time.monotonic()
+                    last_rx = clock_now()
                 if g.outbox:
                     self._flush_outbox()
                 if inline:
-                    now = time.monotonic()
+                    now = clock_now()
                     pending = self._inline
                     sa = self._sample_at
                     if pending and (now - last_rx >= gap or now - self._inline_first >= defer

@@ -32,12 +32,12 @@ flushed every tick, so a kill loses at most a fraction of a second.
 
 from __future__ import annotations
 
-import time
 from typing import Optional
 
 import numpy as np
 
 from mavguard.estimation.detector import FLAG_NAMES
+from .clock import us_of
 from mavguard.protocol import Frame, setpoint_content
 
 from .guard import GCS
@@ -72,17 +72,15 @@ class RecordStage:
                 self.mcap.close()
             raise
         self.guard = None
-        self._offset_ns = time.time_ns() - int(time.monotonic() * 1e9)
         self.tlog_records = 0
         self.failed: Optional[str] = None
         self._final_counts: dict = {}
 
     def attach(self, guard) -> None:
         self.guard = guard
-        self._offset_ns = time.time_ns() - int(guard.clock() * 1e9)
 
     def _ns(self, wall: float) -> int:
-        return int(wall * 1e9) + self._offset_ns
+        return us_of(wall) * 1000  # the guard's clock is in epoch microseconds (clock.py)
 
     # -- raw frames --------------------------------------------------------------------
     def _raw(self, direction: int, t_ns: int, items, replaced) -> None:

@@ -502,9 +502,12 @@ def _read_chunk(f, offset: int) -> list[Message]:
     return [r for r in breakup_chunk(chunk) if isinstance(r, Message)]
 
 
-def _iter(path: str, select: Callable[[Channel], bool]) -> Iterator[tuple[Channel, Message]]:
+def _iter(path: str, select: Callable[[Channel], bool], file_order: bool = False) -> Iterator[tuple[Channel, Message]]:
     walk = _walk(path)
     keep = {cid for cid, ch in walk.channels.items() if select(ch)}
+    if file_order:
+        yield from _iter_file_order(path, walk, keep)
+        return
     heap: list = []
     for start, offset, ids in walk.chunks:
         if ids & keep:
@@ -529,21 +532,46 @@ def _iter(path: str, select: Callable[[Channel], bool]) -> Iterator[tuple[Channe
         raise McapReadError(walk.error[0], walk.error[1], path, yielded)
 
 
+def _iter_file_order(path: str, walk, keep: set) -> Iterator[tuple[Channel, Message]]:
+    """Messages in the order they were written: chunk by chunk, and within a chunk."""
+    items = [(offset, None) for _, offset, ids in walk.chunks if ids & keep]
+    items += [(offset, msg) for offset, msg in walk.loose if msg.channel_id in keep]
+    items.sort(key=lambda it: it[0])
+    channels = walk.channels
+    yielded = 0
+    with open(path, "rb") as f:
+        for offset, msg in items:
+            if msg is not None:
+                yielded += 1
+                yield channels[msg.channel_id], msg
+                continue
+            for m in _read_chunk(f, offset):
+                if m.channel_id in keep:
+                    yielded += 1
+                    yield channels[m.channel_id], m
+    if walk.error is not None:
+        raise McapReadError(walk.error[0], walk.error[1], path, yielded)
+
+
 def _topic_set(topics: Optional[Iterable[str]]) -> Optional[set]:
     if topics is None:
         return None
     return {topics} if isinstance(topics, str) else set(topics)
 
 
-def iter_mcap_messages(path: PathLike, topics: Optional[Iterable[str]] = None) -> Iterator[tuple[Channel, Message]]:
-    """Yield ``(channel, message)`` (mcap record objects) of every channel, in log-time order.
+def iter_mcap_messages(path: PathLike, topics: Optional[Iterable[str]] = None,
+                       file_order: bool = False) -> Iterator[tuple[Channel, Message]]:
+    """Yield ``(channel, message)`` (mcap record objects) of every channel, in log-time order
+    (``file_order``: in the order they were written, which is the order the guard
+    handled them; a frame the guard sends is stamped when it is sent, which can be
+    later than frames received before it and handled after it).
 
     ``topics`` restricts the topics.  After the last readable message, raises
     ``McapReadError(offset, reason)`` if the file is truncated, corrupt or not
     MCAP.  ``message.sequence`` links a forwarded frame to the one it replaced.
     """
     wanted = _topic_set(topics)
-    return _iter(os.fspath(path), lambda ch: wanted is None or ch.topic in wanted)
+    return _iter(os.fspath(path), lambda ch: wanted is None or ch.topic in wanted, file_order)
 
 
 def iter_mcap_frames(path: PathLike) -> Iterator[tuple[int, str, bytes]]:

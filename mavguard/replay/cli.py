@@ -64,7 +64,7 @@ def run_cli(args) -> int:
     from .analysis import TruthError, read_attacker_log
     from .report import print_report, vehicle_tables
     from .run import replay
-    from .source import ReplayError, detect_format, entries
+    from .source import ReplayError, detect_format
 
     path = args.file
     try:

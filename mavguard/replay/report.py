@@ -49,7 +49,7 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
             s += f" (median {rate:.0f} Hz{f', {gaps} gaps > 0.5 s' if gaps else ''})"
         if c["reboots"]:
             s += f", {c['reboots']} reboot{'s' if c['reboots'] > 1 else ''}"
-        s += f"; reference: "
+        s += "; reference: "
         if c["setpoints"] > c["setpoints_unusable"]:
             s += (f"the GCS's setpoints (SET_POSITION_TARGET_LOCAL_NED, {c['setpoints']} received"
                   + (f", {c['setpoints_unusable']} unusable" if c['setpoints_unusable'] else "") + ")")

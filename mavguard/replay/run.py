@@ -13,9 +13,6 @@ configuration and mode (an MCAP recording carries both).
 
 from __future__ import annotations
 
-import json
-import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -63,21 +60,15 @@ class _Collect:
         self.t = None
         self.restarts += 1
 
-    def forwarded(self, ref) -> None:
-        self.calls.append((FORWARDED, ref))
+    def forwarded(self, ref, t=None) -> None:
+        self.calls.append((FORWARDED, ref, t))
 
 
-class _Forwarded:
-    """Tells each vehicle's engine what it was sent (the GCS's setpoints as forwarded)."""
-
-    def forwarded(self, v, sp_sent, rewritten: bool, wall: float) -> None:
-        _tell(v, sp_sent)
-
-
-def _tell(v, sp) -> None:
+def _tell(v, sp, wall: float) -> None:
+    """What the live compensate stage does after a refresh: the engine hears what was sent."""
     ref, _ = interpret_setpoint(sp, v.autopilot)
     if ref is not None and v.engine is not None and hasattr(v.engine, "forwarded"):
-        v.engine.forwarded(ref)
+        v.engine.forwarded(ref, v.clock.now(wall))
 
 
 class _Events:
@@ -122,7 +113,6 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
     """
     t0 = time.perf_counter()
     info, stream = entries(path, progress)
-    collectors: dict[int, list] = {}
 
     def make(m: str):
         c = _Collect(m)
@@ -133,7 +123,7 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
     ev = _Events()
     now = [0.0]
     guard = Guard(GuardOptions(mode="monitor", request_rates=False, status_interval=0.0),
-                  [detect, _Forwarded(), ev], clock=lambda: now[0], log=lambda line: None,
+                  [detect, ev], clock=lambda: now[0], log=lambda line: None,
                   use_attitude=use_attitude)
     batch = []
     for entry in stream:
@@ -144,7 +134,7 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
             guard.idle(deadline)
         now[0] = wall
         if entry[0] == GUARD_SP:
-            _guard_setpoint(guard, entry[3])
+            _guard_setpoint(guard, entry[3], wall)
             continue
         batch.append(entry)
         guard.process(batch)
@@ -179,7 +169,7 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
     return Replay(info, vehicles, ev.events, time.perf_counter() - t0, run_mode, others)
 
 
-def _guard_setpoint(guard, raw: bytes) -> None:
+def _guard_setpoint(guard, raw: bytes, wall: float) -> None:
     """A correction the live guard sent on its own: in force at the vehicle from then on."""
     from ..protocol import parse_frame
 
@@ -189,7 +179,7 @@ def _guard_setpoint(guard, raw: bytes) -> None:
         return
     v = guard.target(sp.target_system) if sp is not None else None
     if v is not None:
-        _tell(v, sp)
+        _tell(v, sp, wall)
 
 
 def _run_engine(calls: list, cfg, sysid: int) -> tuple[Optional[Track], float]:

@@ -14,8 +14,9 @@ a rewritten setpoint on link 1 just before its forwarded form on link 3).  A set
 frame is read as the vehicle's (GCS heartbeats and the guard's own frames among
 them are ignored by the guard as they are live).
 
-MCAP (mavguard's ``--record``): frames by channel; a ``/mavlink/forwarded_to_vehicle``
-frame carries the MCAP sequence of the GCS frame it replaced.
+MCAP (mavguard's ``--record``): frames by channel, read in the order they were
+written (the order the guard handled them); a ``/mavlink/forwarded_to_vehicle`` frame
+carries the MCAP sequence of the GCS frame it replaced.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
 
 from ..protocol import Frame, split
+from ..proxy.clock import seconds
 from ..proxy.guard import GCS, VEHICLE
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -116,7 +118,7 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
         info.records += 1
         link = t_us & 3
         info.links[link] = info.links.get(link, 0) + 1
-        wall = (t_us & ~3) * 1e-6
+        wall = seconds(t_us & ~3)  # the guard's clock reading (proxy/clock.py)
         _stamp(info, wall)
         if progress is not None and n % 4096 == 0:
             progress(reader.offset)
@@ -166,13 +168,13 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                 yield e
 
     try:
-        for channel, msg in iter_mcap_messages(info.path):
+        for channel, msg in iter_mcap_messages(info.path, file_order=True):
             topic = channel.topic
             if not topic.startswith("/mavlink/"):
                 continue
             n += 1
             info.records += 1
-            wall = msg.log_time * 1e-9
+            wall = seconds(msg.log_time // 1000)
             _stamp(info, wall)
             if progress is not None and n % 4096 == 0:
                 progress(int(info.size * min(1.0, n / max(1, info.records))))

@@ -15,7 +15,6 @@ MAVLink 1 frames mixed in, a second vehicle, a GCS that never sends local setpoi
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -124,7 +123,7 @@ def write_flight_tlog(path: str, opts: SynthOptions, guard=None, gains=None) -> 
                 # the GCS's setpoint, as the guard forwards it
                 ref = to_reference(sp)
                 fwd_ref = engine.forward(ref, t)
-                engine.forwarded(fwd_ref)
+                engine.forwarded(fwd_ref, t)
                 fwd = to_setpoint(fwd_ref)
                 wall_sp = wall + 5e-4
                 if opts.global_setpoints_only:

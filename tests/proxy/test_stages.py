@@ -34,7 +34,7 @@ class FakeEngine:
         self.restarts += 1
         self.t = None
 
-    def forwarded(self, ref):
+    def forwarded(self, ref, t=None):
         self.sent.append(ref)
 
     def step(self, t, p, v, ref, attitude=None):
@@ -159,15 +159,19 @@ def test_estimator_runs_only_while_the_vehicle_tracks_setpoints():
     assert h.events("estimator_paused")
 
 
-def test_only_the_newest_sample_of_a_batch_is_estimated():
+def test_every_sample_of_a_batch_is_estimated_in_order():
+    """No sample is dropped when several arrive in one batch: the estimator's decisions
+    must not depend on how the loop happened to batch entries (a replay of the recording
+    processes them one by one and must reach the same state)."""
     h, _, engines = make("monitor")
     h.from_vehicle(heartbeat())
     h.from_gcs(setpoint())
     g = h.guard
     entries = [(VEHICLE, time.time_ns(), h.clock(), split(lpn(1.0 + 0.02 * k))) for k in range(5)]
     g.process(entries)
-    assert [c[0] for c in engines[0].calls] == [pytest.approx(1.08)]
-    assert g.vehicles[1].skipped == 4 and g.vehicles[1].samples == 5
+    g.idle(h.clock() + 1.0)  # the last one waits for its ATTITUDE until the deadline
+    assert [c[0] for c in engines[0].calls] == [pytest.approx(1.0 + 0.02 * k) for k in range(5)]
+    assert g.vehicles[1].skipped == 0 and g.vehicles[1].samples == 5
 
 
 def test_attitude_of_the_same_time_is_awaited_then_extrapolated():
@@ -369,6 +373,7 @@ def test_falling_behind_fails_open():
     assert v.compensating
     # a sample that waited 0.3 wall s (the clock runs at real time): 300 ms behind
     h.guard.process([(VEHICLE, time.time_ns(), h.clock() - 0.3, split(lpn(1.2)))])
+    h.guard.idle(h.clock())  # no ATTITUDE came: the loop hands it over at its deadline
     assert v.fail_open and "behind" in v.fail_open
     assert _rewrite(comp, h, setpoint())[1] is None
 

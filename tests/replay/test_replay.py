@@ -1,7 +1,6 @@
 """mavguard replay on recorded flights: clean, messy and broken files."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
