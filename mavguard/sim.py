@@ -133,7 +133,6 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
     flags, last, first_attack, u_max, diverged, false_flags = [], None, None, 0.0, None, 0
     eng_time, eng_n = 0.0, 0
     sp_gcs = scenario.trajectory.setpoint(0.0)
-    m = scenario.params.mass
     for k in range(n + 1):
         t = k * dtp
         if k % sp_every == 0:
@@ -169,7 +168,7 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
         if k % sp_every == 0 or k % every == 0:
             # each setpoint the GCS sends passes the guard, then the attacker
             fwd_ref = engine.forward(to_reference(sp_gcs), t)
-            engine.forwarded(fwd_ref)
+            engine.forwarded(fwd_ref, t)
             fwd = to_setpoint(fwd_ref)
             plnt.set_setpoint(scenario.attack.tamper(fwd, t))
         plnt.set_disturbance(scenario.disturbances.at(t))

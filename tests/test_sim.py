@@ -8,7 +8,6 @@ the real stack is held to.
 """
 
 import functools
-import math
 
 import numpy as np
 import pytest

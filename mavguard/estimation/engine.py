@@ -128,6 +128,19 @@ class Output:
     restarted: bool = False
 
 
+def _take(events: list, t_mid: float, fwd):
+    """The setpoint in force over a step whose middle is ``t_mid``: the last reported of
+    those sent up to then (reports come in the order the setpoints were sent), and the
+    rest of the queue."""
+    keep = []
+    for te, f in events:
+        if te <= t_mid:
+            fwd = f
+        else:
+            keep.append((te, f))
+    return fwd, keep
+
+
 class _System:
     """The stacked linear models, sampled exactly per step length (cached)."""
 
@@ -262,7 +275,9 @@ class Engine:
         self.X = np.zeros(n)
         self._w = None  # the inputs at the start of the current step (after the last correction)
         self._x = None  # the state of the last sample
+        self._ref_prev: Optional[Reference] = None  # the GCS's reference at the last sample
         self.fwd: Optional[Reference] = None  # the setpoint in force at the vehicle (forwarded())
+        self._events: list = []  # (vehicle time, setpoint) sent since the last sample
 
     # -- the correction as the vehicle receives it -------------------------------
     def forward(self, ref: Reference, t: Optional[float] = None) -> Reference:
@@ -295,20 +310,29 @@ class Engine:
         clipped = env.clip(net)
         return u if clipped is net else u - (net - clipped)
 
-    def forwarded(self, fwd: Reference) -> None:
-        """The setpoint the vehicle was sent (rewritten or not): in force from now on.
+    def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
+        """The setpoint the vehicle was sent (rewritten or not), at vehicle time ``t``.
 
         Call it for every setpoint that goes to the vehicle -- the GCS's as forwarded,
-        and any the guard sends itself.  The observers then expect the vehicle to
-        execute what it was actually sent: a correction that could not be delivered
-        (fail-open, a signed frame) is not assumed delivered, and a replay that makes
-        the same calls from the recording reaches the same state.  Until the first
-        call the GCS's own reference is taken to be in force.
+        and any the guard sends itself -- with the (estimated) vehicle time it was
+        sent; ``t`` None: right after the last sample.  The observers then expect the
+        vehicle to execute what it was actually sent: a correction that could not be
+        delivered (fail-open, a signed frame) is not assumed delivered, and a replay
+        that makes the same calls from the recording reaches the same state.
+
+        Report them in the order they were sent.  Over the step from one sample to the
+        next the setpoint in force is the last one sent before the middle of the step (a
+        setpoint sent later counts from the next step on).  Until the first call the
+        GCS's own reference is taken to be in force.
         """
-        self.fwd = fwd
-        if self._w is not None and self._x is not None:
-            # the command changes now: the current interval starts from the new one
-            self._w[6:9] = self._expected(self._x, fwd)
+        te = float(t) if t is not None else (self.t if self.t is not None else -math.inf)
+        self._events.append((te, fwd))
+
+    def _in_force(self, t_mid: float) -> Optional[Reference]:
+        """Take the setpoints sent up to ``t_mid`` off the queue: the latest is in force."""
+        if self._events:
+            self.fwd, self._events = _take(self._events, t_mid, self.fwd)
+        return self.fwd
 
     # -- one telemetry sample ----------------------------------------------------
     def restart(self) -> None:
@@ -351,15 +375,21 @@ class Engine:
             self.restart()
             restarted = True
         u_0 = self.model.control(x, ref)
-        u_fwd = self._expected(x, ref if self.fwd is None else self.fwd)
-        w = np.concatenate([x, u_fwd, u_0, (1.0,)])
         X = self.X
         if self.t is None:
+            fwd = self._in_force(t)
+            u_fwd = self._expected(x, ref if fwd is None else fwd)
+            w = np.concatenate([x, u_fwd, u_0, (1.0,)])
             self._initial_state(x, u_fwd, u_0)
             X = self.X
             dt = 0.0
         else:
             dt = t - self.t
+            fwd = self._in_force(self.t + 0.5 * dt)
+            # the command over the step, at both ends, for the setpoint in force
+            self._w[6:9] = self._expected(self._x, self._ref_prev if fwd is None else fwd)
+            u_fwd = self._expected(x, ref if fwd is None else fwd)
+            w = np.concatenate([x, u_fwd, u_0, (1.0,)])
             phi, g0, g1 = self.sys.discrete(dt)
             X = self.X = phi @ X + g0 @ self._w + g1 @ w
         self.t = t
@@ -384,8 +414,9 @@ class Engine:
         e_p = x[:3] - ref.position if ref.position is not None else np.zeros(3)
         flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
         self._compensate(dt, x, a0, F_hat, x_tilde)
-        self._w = w  # forwarded() moves its command part when a new setpoint goes out
+        self._w = w
         self._x = x
+        self._ref_prev = ref
         out = Output(t, flag, self.detector.compensated, self.compensating, F_hat, self.u_c,
                      e_p, x_tilde, r, upper, lower, self.sigma, restarted)
         self.last = out
@@ -395,7 +426,7 @@ class Engine:
     # -- many samples at once (replay) ----------------------------------------------
     def run(self, items) -> list:
         """``step`` and ``forwarded`` for a sequence of items, in order: each item is a
-        sample (t, p, v, ref, attitude) or (FORWARDED, setpoint).  Returns the outputs of
+        sample (t, p, v, ref, attitude) or (FORWARDED, setpoint, t_sent).  Returns the outputs of
         the samples: the same as calling ``step`` for each, to floating-point round-off,
         much faster on long logs.
 
@@ -414,7 +445,7 @@ class Engine:
         while i < n:
             it = items[i]
             if it[0] is FORWARDED:
-                self.forwarded(it[1])
+                self.forwarded(it[1], it[2] if len(it) > 2 else None)
                 i += 1
                 continue
             j = i
@@ -438,13 +469,16 @@ class Engine:
         self._fast_stopped = True
         if not det.armed:
             return i0  # the warm-up goes sample by sample
-        t_prev = self.t
+        t_prev = self.t_before_run = self.t
         dt = items[i0][0] - t_prev
         if not 0 < dt <= cfg.max_gap:
             return i0
         key = int(round(dt * 1e6))
         has_att = items[i0][4] is not None
-        steps, fwd_at, fwd_after = [], [], []
+        # the steps of the run, and for each the setpoint in force over the step before
+        # it (the last one sent up to its middle), as step() would take them off the queue
+        steps, in_force = [], []
+        events = list(self._events)
         fwd = self.fwd
         t_last = t_prev
         j = i0
@@ -452,16 +486,16 @@ class Engine:
         while j < n and len(steps) < self.FAST_MAX:
             it = items[j]
             if it[0] is FORWARDED:
-                fwd = it[1]
-                if fwd_after:
-                    fwd_after[-1] = fwd
+                events.append((t_last if len(it) < 3 or it[2] is None else float(it[2]), it[1]))
                 j += 1
                 continue
             if int(round((it[0] - t_last) * 1e6)) != key or (it[4] is not None) != has_att:
                 break
+            mid = t_last + 0.5 * (it[0] - t_last)  # the arithmetic of step(), to the last bit
+            if events:
+                fwd, events = _take(events, mid, fwd)
             steps.append(j)
-            fwd_at.append(fwd)
-            fwd_after.append(fwd)
+            in_force.append(fwd)
             t_last = it[0]
             j += 1
         m = len(steps)
@@ -477,14 +511,18 @@ class Engine:
             return i0
         refs = [r[3] for r in run]
         U0 = self._control_many(Xm, refs)
-        UF = self._control_many(Xm, [r if f is None else f for r, f in zip(refs, fwd_at)])
-        UA = self._control_many(Xm, [r if f is None else f for r, f in zip(refs, fwd_after)])
+        ends = [r if f is None else f for r, f in zip(refs, in_force)]
+        UF = self._control_many(Xm, ends)  # the command at the end of each step
+        Xs0 = np.vstack([self._x[None, :], Xm[:-1]])  # the state at the start of each step
+        starts = [(self._ref_prev if k == 0 else refs[k - 1]) if f is None else f for k, f in enumerate(in_force)]
+        UA = self._control_many(Xs0, starts)  # the command at the start of each step
         W = np.empty((m, 13))
         W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
-        Wa = W.copy()
-        Wa[:, 6:9] = UA
+        Wp = np.empty((m, 13))
+        Wp[0] = self._w
+        Wp[1:] = W[:-1]
+        Wp[:, 6:9] = UA
         phi, g0, g1 = self.sys.discrete(key * 1e-6)
-        Wp = np.vstack([self._w[None, :], Wa[:-1]])
         Bk = Wp @ g0.T + W @ g1.T  # X_k = phi X_k-1 + Bk[k]
         Xs = np.empty((m, self.sys.n))
         if self.kf is None:
@@ -503,10 +541,8 @@ class Engine:
         stop = m
         env = cfg.envelope
         if env is not None:
-            Fprev = np.vstack([self.F_hat[None, :], Fh[:-1]])
-            bad = self._clips(UF + Fprev)  # at step k, with F_hat_k-1
-            bad_after = self._clips(UA + Fh)  # after step k, with F_hat_k
-            bad[1:] |= bad_after[:-1]
+            Fprev = np.vstack([self.F_hat[None, :], Fh[:-1]])  # both ends use F_hat of the step before
+            bad = self._clips(UF + Fprev) | self._clips(UA + Fprev)
             if bad.any():
                 stop = int(np.argmax(bad))
         if stop == 0:
@@ -535,10 +571,27 @@ class Engine:
         k = m - 1
         self.X = Xs[k].copy()
         self.t, self.F_hat = float(T[k]), Fh[k]
-        self._w, self._x = W[k].copy(), Xm[k].copy()
-        self.fwd = fwd_at[k]
+        self._w, self._x, self._ref_prev = W[k].copy(), Xm[k].copy(), refs[k]
+        # the setpoints the queue held after step k: what step() would have left there
+        self.fwd, self._events = self._replay_queue(items, i0, steps[k])
         self.last = out[-1]
         return steps[k] + 1
+
+    def _replay_queue(self, items, i0: int, last: int):
+        """The in-force setpoint and the pending queue after the run's steps up to item
+        ``last`` (inclusive), re-derived exactly as step() and forwarded() leave them."""
+        events = list(self._events)
+        fwd = self.fwd
+        t_last = self.t_before_run
+        for it in items[i0:last + 1]:
+            if it[0] is FORWARDED:
+                events.append((t_last if len(it) < 3 or it[2] is None else float(it[2]), it[1]))
+                continue
+            mid = t_last + 0.5 * (it[0] - t_last)
+            if events:
+                fwd, events = _take(events, mid, fwd)
+            t_last = it[0]
+        return fwd, events
 
     def _clips(self, net: np.ndarray) -> np.ndarray:
         env = self.cfg.envelope

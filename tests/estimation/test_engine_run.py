@@ -23,9 +23,9 @@ def recorded_calls(name, plant, config, arm, rate=50.0, noise=False):
         calls.append((t, tuple(p), tuple(v), ref, att))
         return step(self, t, p, v, ref, att)
 
-    def spy_fwd(self, ref):
-        calls.append((FORWARDED, ref))
-        return fwd(self, ref)
+    def spy_fwd(self, ref, t=None):
+        calls.append((FORWARDED, ref, t))
+        return fwd(self, ref, t)
     Engine.step, Engine.forwarded = spy, spy_fwd
     try:
         run_arm(sc, g, GAINS, arm, plant, rate, noise)
@@ -66,7 +66,7 @@ def test_run_matches_step_by_step(name, plant, config, arm):
     seq = []
     for c in messy:
         if c[0] is FORWARDED:
-            a.forwarded(c[1])
+            a.forwarded(c[1], c[2])
         else:
             seq.append(a.step(*c))
     fast = b.run(messy)

@@ -1,7 +1,6 @@
 """The attacker core, driven with byte strings: what it rewrites, what it leaves alone,
 how it re-packs, its vehicle clock, and signing."""
 
-import math
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M

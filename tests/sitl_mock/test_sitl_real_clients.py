@@ -10,7 +10,6 @@ import importlib.util
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
