@@ -7,6 +7,7 @@ the whole sequences (with the AUD joining) are checked against the looser bounds
 the real stack is held to.
 """
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -86,17 +87,41 @@ def test_compensated_is_reported_while_compensation_runs(name, plant):
 
 LIMITS = {("point-mass", "paper-bias"): 0.002, ("point-mass", "paper-hybrid"): 0.03,
           ("rigid-body", "paper-bias"): 0.05, ("rigid-body", "paper-hybrid"): 0.1}
+#: how much worse than the same flight without attack or AUD the ISMSC may track [m]
+EXCESS = {("point-mass", "paper-bias"): 0.002, ("point-mass", "paper-hybrid"): 0.01,
+          ("rigid-body", "paper-bias"): 0.002, ("rigid-body", "paper-hybrid"): 0.005}
+
+
+@functools.lru_cache(maxsize=None)
+def clean_window(name, plant):
+    """The tracking error of the same flight with neither attack nor AUD, over the attack phase."""
+    sc = load_scenario(name)
+    clean = dataclasses.replace(sc, attack=NoAttack(), disturbances=DisturbanceSchedule([]))
+    trace = []
+    run_arm(clean, guard(plant), GAINS, "none", plant=plant, trace=trace)
+    t = np.array([x["t"] for x in trace])
+    e = np.linalg.norm(np.array([x["p"] for x in trace]) - np.array([x["p_d"] for x in trace]), axis=1)
+    end = min(sc.disturbances.onsets() + [sc.duration])
+    return float(e[(t >= sc.attack.onset) & (t < end)].mean())
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("plant", ["point-mass", "rigid-body"])
 @pytest.mark.parametrize("name", ["paper-bias", "paper-hybrid"])
 def test_tracking_from_onset_at_50hz(name, plant):
+    """The ISMSC restores the attack-free closed loop (its sliding variable measures the
+    departure from it).  Estimate-only compensation (u_c = -F_hat) is worse except where
+    it beats the attack-free flight itself: on the rigid body under the bias attack the
+    lag-aware F_hat also absorbs part of the attitude lag's own tracking error on the
+    circle (1.9 mm against 2.2 mm unattacked), which the ISMSC, by design, does not."""
     doc = run(name, plant)
     none, comp, ismsc = (attack_phase(doc, a) for a in ("none", "compensation", "ismsc"))
+    clean = clean_window(name, plant)
     assert ismsc <= LIMITS[(plant, name)], ismsc
     assert none >= 1.0
-    assert ismsc <= comp <= none
+    assert ismsc - clean <= EXCESS[(plant, name)], (ismsc, clean)
+    assert comp <= none
+    assert ismsc <= comp or comp < clean, (ismsc, comp, clean)
 
 
 @pytest.mark.slow
