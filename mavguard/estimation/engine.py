@@ -48,6 +48,7 @@ from typing import Optional
 
 import numpy as np
 
+from .calllog import FORWARDED, RESTART, CallLog  # noqa: F401 - FORWARDED: the run() item tag, re-exported
 from .detector import Detector, DetectorConfig
 from .interval import IntervalObserver
 from .lagaware import AxisModel, LagAwareDesign, attitude_accel, attitude_accel_many
@@ -59,7 +60,6 @@ from .uio import UIO
 COMPENSATION = ("none", "estimate", "ismsc")
 DELIVERY = ("accel", "offset")
 ESTIMATORS = ("rao", "lagaware")
-FORWARDED = "forwarded"  # Engine.run item tag: (FORWARDED, setpoint sent to the vehicle)
 
 
 @dataclass
@@ -126,6 +126,123 @@ class Output:
     lower: np.ndarray
     sigma: np.ndarray
     restarted: bool = False
+
+
+@dataclass
+class RunResult:
+    """``Engine.run_log``'s outputs, one row per sample (the fields of ``Output``)."""
+
+    t: np.ndarray
+    flag: np.ndarray
+    compensated: np.ndarray
+    compensating: np.ndarray
+    F_hat: np.ndarray
+    u_c: np.ndarray
+    e_p: np.ndarray
+    x_tilde: np.ndarray
+    r: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    sigma: np.ndarray
+    restarted: np.ndarray
+
+    @classmethod
+    def empty(cls, m: int) -> "RunResult":
+        z = lambda w: np.zeros((m, w))  # noqa: E731
+        return cls(np.zeros(m), np.zeros(m, np.int64), np.zeros(m, bool), np.zeros(m, bool), z(3), z(3), z(3),
+                   z(6), np.zeros(m), z(6), z(6), z(3), np.zeros(m, bool))
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def put(self, k: int, o: Output) -> None:
+        self.t[k], self.flag[k], self.compensated[k], self.compensating[k] = o.t, o.flag, o.compensated, o.compensating
+        self.F_hat[k], self.u_c[k], self.e_p[k], self.x_tilde[k] = o.F_hat, o.u_c, o.e_p, o.x_tilde
+        self.r[k], self.upper[k], self.lower[k], self.sigma[k], self.restarted[k] = \
+            o.r, o.upper, o.lower, o.sigma, o.restarted
+
+    def put_many(self, k0, t, flag, compensated, compensating, F_hat, u_c, e_p, x_tilde, r, upper, lower,
+                 sigma) -> None:
+        s = slice(k0, k0 + len(t))
+        self.t[s], self.flag[s], self.compensated[s], self.compensating[s] = t, flag, compensated, compensating
+        self.F_hat[s], self.u_c[s], self.e_p[s], self.x_tilde[s] = F_hat, u_c, e_p, x_tilde
+        self.r[s], self.upper[s], self.lower[s], self.sigma[s] = r, upper, lower, sigma
+
+    def output(self, k: int) -> Output:
+        return Output(float(self.t[k]), int(self.flag[k]), bool(self.compensated[k]), bool(self.compensating[k]),
+                      self.F_hat[k].copy(), self.u_c[k].copy(), self.e_p[k].copy(), self.x_tilde[k].copy(),
+                      float(self.r[k]), self.upper[k].copy(), self.lower[k].copy(), self.sigma[k].copy(),
+                      bool(self.restarted[k]))
+
+    def outputs(self) -> list:
+        return [self.output(k) for k in range(len(self))]
+
+
+class _RefTable:
+    """A CallLog's references as arrays for Eq. 5 on many rows, plus any Reference the
+    engine already held (appended on first sight)."""
+
+    def __init__(self, log: CallLog):
+        self.log = log
+        self.P, self.V, self.A = log.ref_p, log.ref_v, log.ref_a
+        self._ids = {id(r): i for i, r in log._refs.items()}
+        self._extra: dict[int, Reference] = {}
+        self._prepare()
+
+    def _prepare(self) -> None:
+        self.has_p = ~np.isnan(self.P[:, 0])
+        self.has_v = ~np.isnan(self.V[:, 0])
+        self.has_a = ~np.isnan(self.A[:, 0])
+        self.P0 = np.where(self.has_p[:, None], self.P, 0.0)
+        self.V0 = np.where(self.has_v[:, None], self.V, 0.0)
+        self.A0 = np.where(self.has_a[:, None], self.A, 0.0)
+
+    def ref(self, i: int) -> Reference:
+        r = self._extra.get(i)
+        if r is None:
+            r = self.log.reference(i)
+            self._ids[id(r)] = i
+        return r
+
+    def index(self, ref: Optional[Reference]) -> int:
+        """The row of ``ref`` (by identity), appended if it is not in the log."""
+        if ref is None:
+            return -1
+        i = self._ids.get(id(ref))
+        if i is None:
+            row = lambda x: np.full((1, 3), np.nan) if x is None else np.asarray(x, float)[None, :]  # noqa: E731
+            i = self.P.shape[0]
+            self.P = np.vstack([self.P, row(ref.position)])
+            self.V = np.vstack([self.V, row(ref.velocity)])
+            self.A = np.vstack([self.A, row(ref.acceleration)])
+            self._prepare()
+            self._ids[id(ref)] = i
+            self._extra[i] = ref
+        return i
+
+    def control(self, model: VehicleModel, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """``model.control`` for each (state, reference row), the same arithmetic."""
+        hp = self.has_p[rows]
+        out = -model.kp * (X[:, :3] - self.P0[rows]) - model.kv * (X[:, 3:] - self.V0[rows]) + self.A0[rows]
+        if hp.all():
+            return out
+        nop = ~hp
+        hv, ha = self.has_v[rows] & nop, self.has_a[rows] & nop
+        if hv.any():
+            out[hv] = -model.kv * (X[hv, 3:] - self.V[rows[hv]]) + self.A0[rows[hv]]
+        acc = ha & ~hv
+        if acc.any():
+            out[acc] = self.A[rows[acc]]
+        brake = nop & ~hv & ~ha
+        if brake.any():
+            out[brake] = -model.kv * X[brake, 3:]
+        return out
+
+    def position_error(self, X: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """e_p = p - p_d where the reference has a position, else 0 (as ``step``)."""
+        hp = self.has_p[rows]
+        d = X[:, :3] - self.P0[rows]
+        return d if hp.all() else np.where(hp[:, None], d, 0.0)
 
 
 def _take(events: list, t_mid: float, fwd):
@@ -425,10 +542,14 @@ class Engine:
 
     # -- many samples at once (replay) ----------------------------------------------
     def run(self, items) -> list:
-        """``step`` and ``forwarded`` for a sequence of items, in order: each item is a
-        sample (t, p, v, ref, attitude) or (FORWARDED, setpoint, t_sent).  Returns the outputs of
-        the samples: the same as calling ``step`` for each, to floating-point round-off,
-        much faster on long logs.
+        """``step``, ``forwarded`` and ``restart`` for a sequence of items, in order: each
+        item is a sample (t, p, v, ref, attitude), (FORWARDED, setpoint, t_sent) or None
+        (a restart).  Returns the outputs of the samples: the same as calling ``step``
+        for each, to floating-point round-off, much faster on long logs."""
+        return self.run_log(CallLog.from_calls(items)).outputs()
+
+    def run_log(self, log: CallLog) -> "RunResult":
+        """``run`` on the array form of the calls (calllog.py), with array outputs.
 
         Between the events that make the chain nonlinear -- the envelope clipping, the
         step length changing, a restart -- the chain is one linear time-invariant
@@ -438,84 +559,102 @@ class Engine:
         back into the observers, follow on the arrays.  Anything else goes through
         ``step`` as usual, from the exact state before it.
         """
-        items = list(items)
-        out: list = []
-        i, n = 0, len(items)
-        hold = 0  # after a linear run ends early, go sample by sample for a while
-        while i < n:
-            it = items[i]
-            if it[0] is FORWARDED:
-                self.forwarded(it[1], it[2] if len(it) > 2 else None)
-                i += 1
-                continue
-            j = i
+        log.check()
+        m = len(log)
+        res = RunResult.empty(m)
+        tab = _RefTable(log)
+        X6 = np.hstack([log.p, log.v]) if m else np.zeros((0, 6))
+        T = log.t.tolist()
+        # plain lists: the per-sample loops below index them one element at a time
+        evb, evr, evt = log.ev_before.tolist(), log.ev_ref.tolist(), log.ev_t.tolist()
+        lists = (T, evb, evr, evt, (~np.isnan(log.att[:, 0])).tolist() if m else [])
+        e, ne = 0, len(evt)
+        k, hold = 0, 0
+        while True:
+            while e < ne and evb[e] == k:  # the calls before sample k
+                i = evr[e]
+                if i == RESTART:
+                    self.restart()
+                else:
+                    te = evt[e]
+                    self.forwarded(tab.ref(i), None if te != te else te)
+                e += 1
+            if k >= m:
+                break
+            j = k
             if hold <= 0 and self.t is not None and self._w is not None:
-                j = self._fast(items, i, out)
-                if j < n and self._fast_stopped:
+                j, e = self._fast_log(log, tab, X6, lists, k, e, res)
+                if j < m and self._fast_stopped:
                     hold = self.FAST_MIN
-            if j == i:
-                out.append(self.step(*it))
-                j = i + 1
+            if j == k:
+                res.put(k, self.step(T[k], X6[k, :3], X6[k, 3:], tab.ref(int(log.ref[k])), log.attitude(k)))
+                j = k + 1
                 hold -= 1
-            i = j
-        return out
+            k = j
+        return res
 
-    FAST_MIN, FAST_MAX = 8, 256
+    FAST_MIN, FAST_MAX = 8, 2048
     _fast_stopped = False
 
-    def _fast(self, items, i0: int, out: list) -> int:
-        """A run of samples from ``i0`` on the linear path; return the next item index."""
+    def _fast_log(self, log: CallLog, tab: "_RefTable", X6, lists, k0: int, e0: int, res) -> tuple:
+        """A run of samples from ``k0`` on the linear path (the calls before ``k0`` are
+        made); return the next sample index and the next call index."""
         cfg, det = self.cfg, self.detector
         self._fast_stopped = True
         if not det.armed:
-            return i0  # the warm-up goes sample by sample
-        t_prev = self.t_before_run = self.t
-        dt = items[i0][0] - t_prev
+            return k0, e0  # the warm-up goes sample by sample
+        T, evb, evr, evt, with_att = lists
+        t_prev = self.t
+        dt = T[k0] - t_prev
         if not 0 < dt <= cfg.max_gap:
-            return i0
+            return k0, e0
         key = int(round(dt * 1e6))
-        has_att = items[i0][4] is not None
+        att_all = log.att
+        has_att = with_att[k0]
         # the steps of the run, and for each the setpoint in force over the step before
         # it (the last one sent up to its middle), as step() would take them off the queue
-        steps, in_force = [], []
-        events = list(self._events)
-        fwd = self.fwd
-        t_last = t_prev
-        j = i0
-        n = len(items)
-        while j < n and len(steps) < self.FAST_MAX:
-            it = items[j]
-            if it[0] is FORWARDED:
-                events.append((t_last if len(it) < 3 or it[2] is None else float(it[2]), it[1]))
-                j += 1
-                continue
-            if int(round((it[0] - t_last) * 1e6)) != key or (it[4] is not None) != has_att:
+        ne, n_all = len(evt), len(T)
+        pending = [(te, tab.index(f)) for te, f in self._events]
+        fwd = -1 if self.fwd is None else tab.index(self.fwd)
+        in_force, snaps = [], []
+        e, k, t_last = e0, k0, t_prev
+        while k < n_all and k - k0 < self.FAST_MAX:
+            e1 = e
+            if k > k0:
+                while e1 < ne and evb[e1] == k and evr[e1] != RESTART:
+                    e1 += 1
+                if e1 < ne and evb[e1] == k:
+                    break  # a restart before sample k: step() handles it
+            tk = T[k]
+            if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
                 break
-            mid = t_last + 0.5 * (it[0] - t_last)  # the arithmetic of step(), to the last bit
-            if events:
-                fwd, events = _take(events, mid, fwd)
-            steps.append(j)
+            for q in range(e, e1):
+                te = evt[q]
+                pending.append((t_last if te != te else te, evr[q]))
+            mid = t_last + 0.5 * (tk - t_last)  # the arithmetic of step(), to the last bit
+            if pending:
+                fwd, pending = _take(pending, mid, fwd)
             in_force.append(fwd)
-            t_last = it[0]
-            j += 1
-        m = len(steps)
+            snaps.append((fwd, tuple(pending), e1))
+            e, t_last = e1, tk
+            k += 1
+        m = len(in_force)
         if m < self.FAST_MIN:
-            return i0
-        run = [items[q] for q in steps]
-        T = np.fromiter((r[0] for r in run), float, m)
-        Xm = np.empty((m, 6))
-        for k, r in enumerate(run):
-            Xm[k, :3] = r[1]
-            Xm[k, 3:] = r[2]
+            return k0, e0
+        Tr = log.t[k0:k0 + m]
+        Xm = X6[k0:k0 + m]
         if not np.all(np.isfinite(Xm)):
-            return i0
-        refs = [r[3] for r in run]
-        U0 = self._control_many(Xm, refs)
-        ends = [r if f is None else f for r, f in zip(refs, in_force)]
-        UF = self._control_many(Xm, ends)  # the command at the end of each step
+            return k0, e0
+        R = log.ref[k0:k0 + m]
+        F = np.array(in_force, dtype=np.int64)
+        U0 = tab.control(self.model, Xm, R)
+        ends = np.where(F >= 0, F, R)
+        UF = tab.control(self.model, Xm, ends)  # the command at the end of each step
         Xs0 = np.vstack([self._x[None, :], Xm[:-1]])  # the state at the start of each step
-        starts = [(self._ref_prev if k == 0 else refs[k - 1]) if f is None else f for k, f in enumerate(in_force)]
-        UA = self._control_many(Xs0, starts)  # the command at the start of each step
+        starts = np.empty(m, dtype=np.int64)
+        starts[1:] = np.where(F[1:] >= 0, F[1:], R[:-1])
+        starts[0] = F[0] if F[0] >= 0 else tab.index(self._ref_prev)
+        UA = tab.control(self.model, Xs0, starts)  # the command at the start of each step
         W = np.empty((m, 13))
         W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
         Wp = np.empty((m, 13))
@@ -533,65 +672,45 @@ class Engine:
             xr = Xs[:, self.s_rao]
             Fh = (Xm - xr[:, :6]) @ self.rao.GH1.T + xr[:, 6:]
         else:
-            Fh = self._fast_kf(phi, Bk, Xm, UF, run, has_att, key * 1e-6, Xs)
+            Fh = self._fast_kf(phi, Bk, Xm, UF, att_all[k0:k0 + m] if has_att else None, key * 1e-6, Xs)
             if Fh is None:
-                return i0
+                return k0, e0
         # the envelope: the first sample whose command (at the step, or after the
         # setpoints that followed it) the vehicle would clip
         stop = m
-        env = cfg.envelope
-        if env is not None:
+        if cfg.envelope is not None:
             Fprev = np.vstack([self.F_hat[None, :], Fh[:-1]])  # both ends use F_hat of the step before
             bad = self._clips(UF + Fprev) | self._clips(UA + Fprev)
             if bad.any():
                 stop = int(np.argmax(bad))
         if stop == 0:
-            return i0
+            return k0, e0
         if stop == m:
             self._fast_stopped = False
         m = stop
-        x_tilde = Xm[:m] @ self.uio.R.T - Xs[:m, self.s_uio]
+        Xm, Tr, R = Xm[:m], Tr[:m], R[:m]
+        x_tilde = Xm @ self.uio.R.T - Xs[:m, self.s_uio]
         up, lo = Xs[:m, self.s_up], Xs[:m, self.s_lo]
-        r = (np.maximum(Xm[:m] - up, lo - Xm[:m]) - self.n_bar).max(axis=1)
-        EP = np.zeros((m, 3))
-        for k, ref in enumerate(refs[:m]):
-            if ref.position is not None:
-                EP[k] = Xm[k, :3] - ref.position
+        r = (np.maximum(Xm - up, lo - Xm) - self.n_bar).max(axis=1)
+        EP = tab.position_error(Xm, R)
         a0 = Xs[:m, self.s_lr] @ self._Cl.T + U0[:m] @ self._Dl.T
         Fh = Fh[:m]
         Fpred = self._predicted_many(Xs[:m], key * 1e-6)
         flags, ev, att, ep_f = det.update_many(key * 1e-6, EP, x_tilde, r)
-        comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm[:m], a0, Fh, Fpred, ev, att, x_tilde)
-        eps = det.thresholds["eps"]
-        for k in range(m):
-            compd = bool(att[k] and comp_before[k] and ep_f[k] <= eps)
-            out.append(Output(float(T[k]), flags[k], compd, bool(comp[k]), Fh[k], uc[k], EP[k],
-                              x_tilde[k], float(r[k]), up[k], lo[k], sig[k], False))
-        det.compensated = out[-1].compensated
-        k = m - 1
-        self.X = Xs[k].copy()
-        self.t, self.F_hat = float(T[k]), Fh[k]
-        self._w, self._x, self._ref_prev = W[k].copy(), Xm[k].copy(), refs[k]
-        # the setpoints the queue held after step k: what step() would have left there
-        self.fwd, self._events = self._replay_queue(items, i0, steps[k])
-        self.last = out[-1]
-        return steps[k] + 1
-
-    def _replay_queue(self, items, i0: int, last: int):
-        """The in-force setpoint and the pending queue after the run's steps up to item
-        ``last`` (inclusive), re-derived exactly as step() and forwarded() leave them."""
-        events = list(self._events)
-        fwd = self.fwd
-        t_last = self.t_before_run
-        for it in items[i0:last + 1]:
-            if it[0] is FORWARDED:
-                events.append((t_last if len(it) < 3 or it[2] is None else float(it[2]), it[1]))
-                continue
-            mid = t_last + 0.5 * (it[0] - t_last)
-            if events:
-                fwd, events = _take(events, mid, fwd)
-            t_last = it[0]
-        return fwd, events
+        comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm, a0, Fh, Fpred, ev, att, x_tilde)
+        compd = np.asarray(att, bool) & comp_before & (ep_f <= det.thresholds["eps"])
+        res.put_many(k0, Tr, flags, compd, comp, Fh, uc, EP, x_tilde, r, up, lo, sig)
+        det.compensated = bool(compd[-1])
+        q = m - 1
+        self.X = Xs[q].copy()
+        self.t, self.F_hat = float(Tr[q]), Fh[q]
+        self._w, self._x, self._ref_prev = W[q].copy(), Xm[q].copy(), tab.ref(int(R[q]))
+        # the setpoints the queue held after the last step: what step() would have left there
+        f, pend, e_next = snaps[q]
+        self.fwd = None if f < 0 else tab.ref(f)
+        self._events = [(te, tab.ref(i)) for te, i in pend]
+        self.last = res.output(k0 + q)
+        return k0 + m, e_next
 
     def _clips(self, net: np.ndarray) -> np.ndarray:
         env = self.cfg.envelope
@@ -625,7 +744,7 @@ class Engine:
             self._v_prev, self._a0_prev = None, None
             if m:
                 self._v_prev, self._a0_prev = Xm[-1, 3:].copy(), a0[-1]
-            return comp, before, uc, [self.sigma] * m if m else []
+            return comp, before, uc, np.tile(self.sigma, (m, 1))
         th = cfg.engage_threshold
         big = np.any(np.abs(Fh) > th, axis=1)
         evidence = np.asarray(ev) | np.asarray(att) | big
@@ -675,26 +794,10 @@ class Engine:
         else:
             self.u_c, self.sigma = np.zeros(3), np.zeros(3)
             sig[~comp] = 0.0
-        sigs = [sig[k] if comp[k] else np.zeros(3) for k in range(m)]
         self._v_prev, self._a0_prev = V[-1].copy(), a0[-1]
-        return comp, before, uc, sigs
+        return comp, before, uc, np.where(comp[:, None], sig, 0.0)
 
-    def _control_many(self, Xm: np.ndarray, refs) -> np.ndarray:
-        """Eq. 5 for each sample (``VehicleModel.control`` on arrays)."""
-        m = self.model
-        n = Xm.shape[0]
-        if all(r.position is not None for r in refs):
-            zero = np.zeros(3)
-            PR = np.array([r.position for r in refs])
-            VR = np.array([zero if r.velocity is None else r.velocity for r in refs])
-            AR = np.array([zero if r.acceleration is None else r.acceleration for r in refs])
-            return -m.kp * (Xm[:, :3] - PR) - m.kv * (Xm[:, 3:] - VR) + AR
-        out = np.empty((n, 3))
-        for k, (x, ref) in enumerate(zip(Xm, refs)):
-            out[k] = m.control(x, ref)
-        return out
-
-    def _fast_kf(self, phi, Bk, Xm, U0, run, has_att, dt, Xs):
+    def _fast_kf(self, phi, Bk, Xm, U0, att, dt, Xs):
         """The lag-aware filter on the linear path: the vertical axis and the lags first
         (they depend on nothing else), then the attitude-derived measurements, then
         the whole system with the measurement updates folded into the recursion."""
@@ -716,10 +819,15 @@ class Engine:
         Pp = np.empty((m, idx.size))
         Xp = self.X[idx]
         Yz = Xm[:, [2, 5]]
+        # the vertical update folded in: X+ = Apost (phi X + b) + Kbar y
+        Ap = np.eye(idx.size)
+        Ap[np.ix_(zsl, zsl)] -= Kz @ Cz
+        Kp_ = np.zeros((idx.size, 2))
+        Kp_[zsl] = Kz
+        phi_pf = Ap @ phi_p
+        Cp = Bp @ Ap.T + Yz @ Kp_.T
         for k in range(m):
-            Xp = phi_p @ Xp + Bp[k]
-            sz_ = Xp[zsl]
-            Xp[zsl] = sz_ + Kz @ (Yz[k] - Cz @ sz_)
+            Xp = phi_pf @ Xp + Cp[k]
             Pp[k] = Xp
         kzi = kz.idx
         Fz = Pp[:, zsl[kzi["F"]]] + (Pp[:, zsl[kzi["h"]]] if "h" in kzi else 0.0)
@@ -729,9 +837,8 @@ class Engine:
         for j, i in enumerate(self._lagged):
             A_rate[:, i] = lf[:, 2 * j + 1]
         kx, ky = self.kf[0], self.kf[1]
-        use_att = has_att and kx.lagged and ky.lagged
+        use_att = att is not None and kx.lagged and ky.lagged
         if use_att:
-            att = np.array([s[4][:6] for s in run], dtype=float)
             acc, acc_rate = attitude_accel_many(att, A[:, 2] + Fz)
             Z = np.empty((m, 8))
             Z[:, 0], Z[:, 1], Z[:, 4], Z[:, 5] = Xm[:, 0], Xm[:, 3], Xm[:, 1], Xm[:, 4]

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from mavguard.config import GuardConfig
+from mavguard.estimation.calllog import CallLog
 from mavguard.estimation.engine import FORWARDED, Engine
 from mavguard.paths import shipped
 from mavguard.sim import guard_for, run_arm
@@ -59,13 +60,18 @@ def test_run_matches_step_by_step(name, plant, config, arm):
         t = t + (rng.uniform(-0.002, 0.002) if 700 <= k < 760 else 0.0)
         if k >= 1200:
             t -= 20.0  # time_boot_ms went back
+        if k == 900:
+            messy.append(None)  # the guard restarted the estimator (a pause)
+            messy.append((FORWARDED, ref, None))  # a setpoint before the vehicle clock is known
         messy.append((t, p, v, ref, att))
     compensation = {"compensation": "estimate"}.get(arm, arm)
     a = Engine(g.engine_config(GAINS, compensation=compensation))
     b = Engine(g.engine_config(GAINS, compensation=compensation))
     seq = []
     for c in messy:
-        if c[0] is FORWARDED:
+        if c is None:
+            a.restart()
+        elif c[0] is FORWARDED:
             a.forwarded(c[1], c[2])
         else:
             seq.append(a.step(*c))
@@ -77,3 +83,20 @@ def test_run_matches_step_by_step(name, plant, config, arm):
         np.testing.assert_allclose(y.u_c, x.u_c, atol=1e-8, rtol=1e-9)
         np.testing.assert_allclose(y.upper, x.upper, atol=1e-9)
         assert y.r == pytest.approx(x.r, abs=1e-9)
+
+
+def test_call_log_holds_the_calls_exactly():
+    _, calls = recorded_calls("paper-hybrid", "rigid-body", "guard.toml", "ismsc")
+    calls = calls[:3000] + [None] + calls[3000:]
+    log = CallLog.from_calls(calls)
+    log.check()
+    back = log.to_calls()
+    assert len(back) == len(calls)
+    for a, b in zip(calls, back):
+        if a is None or b is None:
+            assert a is None and b is None
+        elif a[0] is FORWARDED:
+            assert b[0] == FORWARDED and b[1] is a[1] and b[2] == a[2]
+        else:
+            assert a[0] == b[0] and tuple(a[1]) == b[1] and tuple(a[2]) == b[2] and b[3] is a[3]
+            assert (a[4] is None and b[4] is None) or tuple(a[4]) == b[4]

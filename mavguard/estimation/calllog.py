@@ -1,0 +1,151 @@
+"""The engine calls of one vehicle as arrays: what a replay feeds ``Engine.run_log``.
+
+The live guard calls, per vehicle and in this order, ``step(t, p, v, ref, attitude)``
+for each telemetry sample it estimates on, ``forwarded(setpoint, t_sent)`` for each
+setpoint the vehicle was sent, and ``restart()`` where the estimator restarted.  A
+``CallLog`` holds the same sequence column-wise, so that a 10-minute flight (30,000
+samples, 60,000 setpoints) is a few arrays instead of 100,000 Python objects:
+
+* a table of references (``ref_p``, ``ref_v``, ``ref_a``: rows of NaN where the
+  setpoint has no such field; ``ref_yaw``: NaN for none); samples and setpoints
+  point into it, so a setpoint repeated by the GCS is stored once or many times,
+  as the producer likes;
+* the samples in call order: ``t``, ``p``, ``v``, ``att`` (roll, pitch, yaw, p, q, r;
+  a row of NaN where the sample had no attitude) and ``ref`` (the trusted reference);
+* the other calls in call order: ``forwarded`` reports and restarts, with ``ev_ref``
+  the reference (``RESTART``, -1, for a restart), ``ev_t`` the time sent (NaN:
+  ``t_sent`` None) and ``ev_before`` the index of the first sample stepped after the
+  call (after the last sample: ``len(t)``).
+
+``from_calls`` and ``to_calls`` convert from and to the list form of ``Engine.run``
+(items ``(t, p, v, ref, attitude)``, ``(FORWARDED, setpoint, t_sent)``, None for a
+restart); ``to_calls(log) == calls`` element for element, to the bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .model import Reference
+
+__all__ = ["CallLog", "FORWARDED", "RESTART"]
+
+FORWARDED = "forwarded"  # the tag of a forwarded report in the list form (engine.FORWARDED)
+RESTART = -1  # ev_ref of a restart
+
+
+def _row(x) -> np.ndarray:
+    return np.full(3, np.nan) if x is None else np.asarray(x, dtype=float)
+
+
+@dataclass
+class CallLog:
+    ref_p: np.ndarray  # (r, 3)
+    ref_v: np.ndarray  # (r, 3)
+    ref_a: np.ndarray  # (r, 3)
+    ref_yaw: np.ndarray  # (r,)
+    t: np.ndarray  # (m,)
+    p: np.ndarray  # (m, 3)
+    v: np.ndarray  # (m, 3)
+    att: np.ndarray  # (m, 6)
+    ref: np.ndarray  # (m,) int
+    ev_t: np.ndarray  # (e,)
+    ev_ref: np.ndarray  # (e,) int; RESTART for a restart
+    ev_before: np.ndarray  # (e,) int, non-decreasing
+
+    def __post_init__(self):
+        self._refs: dict[int, Reference] = {}
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    # -- references -------------------------------------------------------------------
+    def reference(self, i: int) -> Reference:
+        """Row ``i`` of the table as a Reference (made once, then shared)."""
+        r = self._refs.get(i)
+        if r is None:
+            p, v, a, y = self.ref_p[i], self.ref_v[i], self.ref_a[i], self.ref_yaw[i]
+            r = Reference.trusted(None if np.isnan(p[0]) else p.copy(), None if np.isnan(v[0]) else v.copy(),
+                                  None if np.isnan(a[0]) else a.copy(), None if np.isnan(y) else float(y))
+            self._refs[i] = r
+        return r
+
+    def attitude(self, k: int) -> Optional[tuple]:
+        a = self.att[k]
+        return None if np.isnan(a[0]) else tuple(float(x) for x in a)
+
+    def check(self) -> None:
+        """Raise ValueError if the arrays do not fit together."""
+        m, e, r = len(self), self.ev_t.shape[0], self.ref_p.shape[0]
+        shapes = {"ref_v": (self.ref_v, (r, 3)), "ref_a": (self.ref_a, (r, 3)), "ref_yaw": (self.ref_yaw, (r,)),
+                  "p": (self.p, (m, 3)), "v": (self.v, (m, 3)), "att": (self.att, (m, 6)), "ref": (self.ref, (m,)),
+                  "ev_ref": (self.ev_ref, (e,)), "ev_before": (self.ev_before, (e,))}
+        for name, (a, shape) in shapes.items():
+            if a.shape != shape:
+                raise ValueError(f"CallLog.{name} has shape {a.shape}, expected {shape}")
+        for name, idx, lo in (("ref", self.ref, 0), ("ev_ref", self.ev_ref, RESTART)):
+            if idx.size and (idx.min() < lo or idx.max() >= r):
+                raise ValueError(f"CallLog.{name} points outside the reference table")
+        pos = self.ev_before
+        if pos.size and (np.any(np.diff(pos) < 0) or pos.min() < 0 or pos.max() > m):
+            raise ValueError(f"CallLog.ev_before must be non-decreasing sample indices in 0..{m}")
+
+    # -- the list form ------------------------------------------------------------------
+    @classmethod
+    def from_calls(cls, calls) -> "CallLog":
+        """From ``Engine.run`` items (None: a restart).  References are tabled by identity."""
+        table: dict[int, int] = {}
+        rows: list = []
+
+        def ref_index(ref: Reference) -> int:
+            i = table.get(id(ref))
+            if i is None:
+                i = table[id(ref)] = len(rows)
+                rows.append(ref)
+            return i
+
+        t, p, v, att, ref, ev_t, ev_ref, ev_before = [], [], [], [], [], [], [], []
+        for c in calls:
+            if c is None:
+                ev_t.append(np.nan)
+                ev_ref.append(RESTART)
+                ev_before.append(len(t))
+            elif c[0] is FORWARDED or c[0] == FORWARDED:
+                te = c[2] if len(c) > 2 else None
+                ev_t.append(np.nan if te is None else float(te))
+                ev_ref.append(ref_index(c[1]))
+                ev_before.append(len(t))
+            else:
+                t.append(float(c[0]))
+                p.append(np.asarray(c[1], dtype=float))
+                v.append(np.asarray(c[2], dtype=float))
+                att.append(np.full(6, np.nan) if c[4] is None else np.asarray(c[4][:6], dtype=float))
+                ref.append(ref_index(c[3]))
+        log = cls(np.array([_row(r.position) for r in rows]).reshape(-1, 3),
+                  np.array([_row(r.velocity) for r in rows]).reshape(-1, 3),
+                  np.array([_row(r.acceleration) for r in rows]).reshape(-1, 3),
+                  np.array([np.nan if r.yaw is None else float(r.yaw) for r in rows]),
+                  np.array(t, dtype=float), np.array(p).reshape(-1, 3), np.array(v).reshape(-1, 3),
+                  np.array(att).reshape(-1, 6), np.array(ref, dtype=np.int64),
+                  np.array(ev_t, dtype=float), np.array(ev_ref, dtype=np.int64),
+                  np.array(ev_before, dtype=np.int64))
+        log._refs = {i: r for i, r in enumerate(rows)}
+        return log
+
+    def to_calls(self) -> list:
+        """The list form: what ``Engine.run`` takes (None for a restart)."""
+        out: list = []
+        e, ne = 0, self.ev_t.shape[0]
+        for k in range(len(self) + 1):
+            while e < ne and self.ev_before[e] == k:
+                i, te = int(self.ev_ref[e]), self.ev_t[e]
+                out.append(None if i == RESTART else
+                           (FORWARDED, self.reference(i), None if np.isnan(te) else float(te)))
+                e += 1
+            if k < len(self):
+                out.append((float(self.t[k]), tuple(float(x) for x in self.p[k]),
+                            tuple(float(x) for x in self.v[k]), self.reference(int(self.ref[k])), self.attitude(k)))
+        return out
