@@ -23,7 +23,7 @@ Everything else -- decoding, the estimator, alerts, recording, status -- runs in
   costs a thread wake-up in the hot path.
 
 In both, at most ``max_queue`` entries wait (beyond: dropped, counted, the vehicles go
-fail-open) and only the newest telemetry sample of a batch is estimated on.
+fail-open) and every telemetry sample is estimated on, in arrival order.
 docs/proxy.md has the measurements behind the default.  Frames the stages originate
 (STATUSTEXT, rate requests) are put in ``guard.outbox`` and sent by this loop, so
 only this thread touches the sockets.
