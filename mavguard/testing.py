@@ -26,6 +26,13 @@ Handles: ``GuardProcess`` (``.ready``, ``.client_url`` / ``.mavsdk_url`` for a G
 ``.vehicle``, ``.lead_in``, ``.onset``, ``.stop()``).  Every process is stopped by pid
 (SIGTERM, SIGKILL after 10 s) when the block or the fixture ends, pass or fail.
 
+MAVProxy as a forwarder in the path (installed apart: ``MAVPROXY_RECIPE``)::
+
+    with start_mavproxy(stack.gcs_url, out=f"udpout:127.0.0.1:{gcs_port}", tlog=tmp / "flight.tlog",
+                        work_dir=tmp) as mavproxy:
+        ...                                    # a GCS listening on gcs_port flies through it
+    # stopped (process group, SIGTERM then SIGKILL): its tlog is complete
+
 Pytest fixtures (import them into a test module or a conftest.py)::
 
     from mavguard.testing import mavguard_stack, mavguard_proxy
@@ -44,7 +51,11 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
+import signal
+import subprocess
 import sys
+import tempfile
 import tomllib
 from pathlib import Path
 from typing import Optional, Sequence, Union
@@ -60,7 +71,7 @@ from sitl_mock.testing import (
 __all__ = [
     "GuardProcess", "Stack", "SitlProcessError", "guard_argv", "start_guard", "start_stack",
     "fly_scenario", "shifted_scenario", "guard_config_for", "toml_dumps", "flag_sequence",
-    "DEFAULT_RAMP", "default_t0",
+    "DEFAULT_RAMP", "default_t0", "MavproxyProcess", "MAVPROXY_RECIPE", "mavproxy_argv", "start_mavproxy",
 ]
 
 DEFAULT_RAMP = 2.0  # vehicle seconds of smooth lead-in onto the circle
@@ -253,13 +264,20 @@ class Stack:
         self.tlog: Optional[Path] = None
         self.final: dict = {}
 
+    def _ground_end(self):
+        """Where the ground side connects: the guard, else the attacker, else the vehicle."""
+        for p in (self.guard, self.attacker, self.vehicle):
+            if p is not None:
+                return p
+        raise RuntimeError("the stack runs no process")
+
     @property
     def gcs_url(self) -> str:
-        return self.guard.client_url
+        return self._ground_end().client_url
 
     @property
     def mavsdk_url(self) -> str:
-        return self.guard.mavsdk_url
+        return self._ground_end().mavsdk_url
 
     @property
     def onset(self) -> Optional[float]:
@@ -438,6 +456,105 @@ def flight_result(stack: Stack, log, guard_summary: Optional[dict]) -> dict:
         "statustext": [list(s) for s in log.statustext],
         "gcs": log.as_dict(), "guard": guard_summary, "log": log,
     }
+
+
+# --------------------------------------------------------------------------------------
+# MAVProxy as a forwarder
+# --------------------------------------------------------------------------------------
+
+MAVPROXY_RECIPE = ("pip install --no-deps 'mavproxy==1.8.75' && pip install pyserial "
+                   "(headless MAVProxy; its declared dependencies are GUI packages it does not need)")
+
+
+def mavproxy_argv(master: str, *, out: Union[str, Sequence[str]] = (),
+                  tlog: Optional[Union[str, Path]] = None, extra_args: Sequence[str] = ()) -> list[str]:
+    """MAVProxy headless, no modules: it forwards ``master`` <-> each ``out`` and, with
+    ``tlog``, writes what it forwards there (and the master's raw bytes to ``tlog``.raw);
+    without ``tlog`` it saves nothing (``--no-state``)."""
+    outs = [out] if isinstance(out, str) else list(out)
+    argv = [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={master}",
+            *(f"--out={o}" for o in outs), "--daemon", "--non-interactive", "--default-modules="]
+    argv += [f"--logfile={Path(tlog).resolve()}"] if tlog is not None else ["--no-state"]
+    return argv + list(extra_args)
+
+
+class MavproxyProcess:
+    """MAVProxy started by ``start_mavproxy``: ``.pid``, ``.alive()``, ``.output()``, ``.stop()``.
+
+    It runs in its own session with ``work_dir`` as its working directory and HOME, so
+    the state it keeps under HOME (``.mavproxy/``) lands there and no start-up script
+    of the user's (``~/.mavinit.scr``) changes what it does.
+    """
+
+    def __init__(self, argv: Sequence[str], work_dir: Union[str, Path], tlog: Optional[Path] = None):
+        self.argv = list(argv)
+        self.tlog = tlog
+        self.returncode: Optional[int] = None
+        self._out = tempfile.TemporaryFile(mode="w+b")
+        env = dict(os.environ, HOME=str(Path(work_dir).resolve()), PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(self.argv, cwd=work_dir, env=env, stdin=subprocess.DEVNULL,
+                                     stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def output(self) -> str:
+        """What it printed (stdout and stderr) so far."""
+        try:
+            self._out.flush()
+            self._out.seek(0)
+            return self._out.read().decode(errors="replace")
+        except ValueError:
+            return ""
+
+    def stop(self, timeout: float = 10.0) -> Optional[int]:
+        """SIGTERM to its process group (it then flushes and closes its logs), SIGKILL after
+        ``timeout``; returns its exit status (MAVProxy 1.8.75 exits 1 after a clean stop)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.returncode = self.proc.returncode
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.proc.wait(timeout=10)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def start_mavproxy(master: str, *, out: Union[str, Sequence[str]], work_dir: Union[str, Path],
+                   tlog: Optional[Union[str, Path]] = None, extra_args: Sequence[str] = ()) -> MavproxyProcess:
+    """Start MAVProxy as a forwarder between ``master`` (e.g. ``stack.gcs_url``) and ``out``
+    (e.g. ``udpout:127.0.0.1:PORT`` of a GCS listening there); returns at once (a GCS knows
+    it is up when the vehicle's frames reach it).  Raises ``ModuleNotFoundError`` naming
+    ``MAVPROXY_RECIPE`` if MAVProxy is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("MAVProxy") is None:
+        raise ModuleNotFoundError(f"MAVProxy is not installed; {MAVPROXY_RECIPE}", name="MAVProxy")
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    return MavproxyProcess(mavproxy_argv(master, out=out, tlog=tlog, extra_args=extra_args), work,
+                           None if tlog is None else Path(tlog))
 
 
 # --------------------------------------------------------------------------------------

@@ -46,7 +46,8 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
             dt = dt[dt > 0]
             rate = 1.0 / np.median(dt) if dt.size else float("nan")
             gaps = int(np.sum(dt > 0.5))
-            s += f" (median {rate:.0f} Hz{f', {gaps} gaps > 0.5 s' if gaps else ''})"
+            gap_s = f", {gaps} gap{'s' if gaps > 1 else ''} > 0.5 s between analysed samples" if gaps else ""
+            s += f" (median {rate:.0f} Hz{gap_s})"
         if c["reboots"]:
             s += f", {c['reboots']} reboot{'s' if c['reboots'] > 1 else ''}"
         s += "; reference: "
@@ -68,6 +69,9 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
                 s += f" Not analysed: {c['telemetry_samples'] - est} samples, while: {'; '.join(not_why[:4])}."
             elif not est:
                 s += " Not analysed: the estimator needs the reference the vehicle tracks and none came."
+            else:
+                s += (f" Not analysed: {c['telemetry_samples'] - est} samples before the estimator first ran "
+                      f"(the vehicle not yet tracking the GCS's setpoints, or no setpoint yet).")
         if c["out_of_order"]:
             s += f" {c['out_of_order']} samples out of order were ignored."
         parts.append(s)

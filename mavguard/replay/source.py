@@ -12,7 +12,12 @@ follows: 0 from the vehicle, 3 to the vehicle; mavguard writes the GCS's origina
 a rewritten setpoint on link 1 just before its forwarded form on link 3).  A setpoint
 (SET_POSITION_TARGET_LOCAL_NED) is a GCS frame wherever it was logged; every other
 frame is read as the vehicle's (GCS heartbeats and the guard's own frames among
-them are ignored by the guard as they are live).
+them are ignored by the guard as they are live).  MAVProxy tags only the frames it
+receives from its master (0) and its own (3); what it forwards from a GCS keeps the
+random low bits of its timestamp, which is why a setpoint is told apart by its
+message id and sender, not by the link: a setpoint on link 3 from (255, 191), the
+guard's identity, is the guard's refresh, so a GCS that uses compid 191 itself would
+be misread.
 
 MCAP (mavguard's ``--record``): frames by channel, read in the order they were
 written (the order the guard handled them); a ``/mavlink/forwarded_to_vehicle`` frame

@@ -205,7 +205,8 @@ def test_mavproxy_forwards_without_breaking_the_vehicle(sitl_vehicle, tmp_path):
          f"--out=udpout:127.0.0.1:{cport}", "--daemon", "--non-interactive", "--default-modules=",
          "--no-state"],
         cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        start_new_session=True)
+        start_new_session=True,
+        env=dict(os.environ, HOME=str(tmp_path)))  # its ~/.mavproxy state and start-up scripts: the test's
     t0 = time.monotonic()
     try:
         hb = client.wait_heartbeat(timeout=30)
