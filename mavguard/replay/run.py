@@ -9,6 +9,12 @@ again by the same code.  The engine calls it would have made are collected and r
 with ``Engine.run`` (the same results as stepping, faster): the same flags at the
 same vehicle timestamps and the same F_hat to round-off, given the same
 configuration and mode (an MCAP recording carries both).
+
+The pass through the guard costs ~20 us a record; ``fast.extract`` makes the same
+engine calls from the file's bytes at a fraction of that and is tried first: when
+the file holds something it does not model it says so (``NotFast``) and the guard
+pass runs (``replay(..., exact=True)`` asks for the guard pass directly).  Both give
+an ``Extraction``: per vehicle the calls as a ``CallLog`` and the report's counters.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from ..estimation.calllog import RESTART, CallLog
 from ..estimation.engine import FORWARDED, Engine
 from ..protocol import decode
 from ..protocol.errors import ProtocolError
@@ -26,6 +33,7 @@ from ..proxy.detect import DetectStage
 from ..proxy.guard import Guard, GuardOptions
 from ..proxy.vehicle import interpret_setpoint
 from .analysis import Track
+from .fast import Extraction, NotFast, VehicleCalls, extract
 from .source import GUARD_SP, SourceInfo, entries
 
 _ZERO = np.zeros(3)
@@ -101,29 +109,57 @@ class Replay:
     wall_s: float
     mode: str
     other_systems: dict  # sysid -> what it was (GCS, companion...) from HEARTBEATs
+    guard_pass: Optional[str] = None  # why the calls came from the guard pass (None: fast.extract)
+
+
+def _options() -> GuardOptions:
+    """The guard's options in a replay (both passes read attitude_wait and ref_timeout here)."""
+    return GuardOptions(mode="monitor", request_rates=False, status_interval=0.0)
 
 
 def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str] = None,
-           use_attitude: bool = True, progress: Optional[Callable[[int], None]] = None) -> Replay:
+           use_attitude: bool = True, progress: Optional[Callable[[int], None]] = None,
+           exact: bool = False) -> Replay:
     """Run the file's entries through the guard and the engine.
 
     ``engine_config(mode)`` gives the EngineConfig for "monitor" or "compensate";
     ``mode`` None: compensate when the file holds rewritten setpoints (the live guard
-    compensated), else what the recording's metadata says, else monitor.
+    compensated), else what the recording's metadata says, else monitor.  The engine
+    calls come from ``fast.extract`` unless it declines or ``exact`` asks for the
+    pass through the guard (``guard_pass``); both give the same calls.
     """
     t0 = time.perf_counter()
+    ext, why = None, "exact pass requested"
+    if not exact:
+        try:
+            ext = extract(path, use_attitude, progress, _options())
+        except NotFast as exc:
+            why = exc.reason
+    if ext is None:
+        ext = guard_pass(path, use_attitude, progress)
+    info = ext.info
+    run_mode = mode
+    if run_mode is None:
+        live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
+        run_mode = ("compensate" if info.rewritten else
+                    live if live in ("monitor", "compensate") else "monitor")
+    vehicles = {}
+    for sysid, vc in ext.vehicles.items():
+        track, us = _run_engine_log(vc.log, engine_config(run_mode), sysid)
+        vehicles[sysid] = VehicleReplay(sysid, vc.autopilot, track, vc.counters, vc.pauses, vc.ref_problems,
+                                        run_mode, us)
+    return Replay(info, vehicles, ext.events, time.perf_counter() - t0, run_mode, {},
+                  None if ext.fast else why)
+
+
+def guard_pass(path: str, use_attitude: bool = True,
+               progress: Optional[Callable[[int], None]] = None) -> Extraction:
+    """The file's entries through the guard and the detect stage, the engine calls collected."""
     info, stream = entries(path, progress)
-
-    def make(m: str):
-        c = _Collect(m)
-        return c
-
-    chosen = {"mode": mode}
-    detect = DetectStage(lambda m: make(m), "monitor")
+    detect = DetectStage(_Collect, "monitor")
     ev = _Events()
     now = [0.0]
-    guard = Guard(GuardOptions(mode="monitor", request_rates=False, status_interval=0.0),
-                  [detect, ev], clock=lambda: now[0], log=lambda line: None,
+    guard = Guard(_options(), [detect, ev], clock=lambda: now[0], log=lambda line: None,
                   use_attitude=use_attitude)
     batch = []
     for entry in stream:
@@ -140,18 +176,12 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
         guard.process(batch)
         batch.clear()
     guard.done()
-    if chosen["mode"] is None:
-        live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
-        chosen["mode"] = "compensate" if info.rewritten else (live if live in ("monitor", "compensate") else "monitor")
-    run_mode = chosen["mode"]
-    others = {}
     vehicles = {}
     for sysid, v in guard.vehicles.items():
         eng = v.engine
         calls = eng.calls if isinstance(eng, _Collect) else []
         if v.autopilot is None and not calls:
             continue
-        track, us = _run_engine(calls, engine_config(run_mode), sysid)
         pauses, probs = {}, {}
         for e in ev.events:
             if e.get("sysid") != sysid:
@@ -160,13 +190,13 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
                 pauses[e.get("reason", "?")] = pauses.get(e.get("reason", "?"), 0) + 1
             if e["event"] == "reference_unusable":
                 probs[e.get("reason", "?")] = probs.get(e.get("reason", "?"), 0) + 1
-        vehicles[sysid] = VehicleReplay(sysid, v.name, track, {
+        vehicles[sysid] = VehicleCalls(sysid, v.name, CallLog.from_calls(calls), {
             "telemetry_samples": v.samples,
             "estimated": sum(1 for c in calls if c is not None and c[0] is not FORWARDED),
             "skipped": v.skipped, "out_of_order": v.out_of_order, "reboots": v.reboots,
             "setpoints": v.setpoints, "setpoints_unusable": v.setpoints_unusable,
-            "mode_last": v.mode, "armed_last": v.armed}, pauses, probs, run_mode, us)
-    return Replay(info, vehicles, ev.events, time.perf_counter() - t0, run_mode, others)
+            "mode_last": v.mode, "armed_last": v.armed}, pauses, probs)
+    return Extraction(info, vehicles, ev.events, fast=False)
 
 
 def _guard_setpoint(guard, raw: bytes, wall: float) -> None:
@@ -182,49 +212,22 @@ def _guard_setpoint(guard, raw: bytes, wall: float) -> None:
         _tell(v, sp, wall)
 
 
-def _run_engine(calls: list, cfg, sysid: int) -> tuple[Optional[Track], float]:
-    """The collected engine calls through one real engine (restarts where the guard restarted it)."""
-    samples = [c for c in calls if c is not None and c[0] is not FORWARDED]
-    if not samples:
+def _run_engine_log(log: CallLog, cfg, sysid: int) -> tuple[Optional[Track], float]:
+    """One vehicle's calls through one real engine (``Engine.run_log``); the track the
+    report and the plots read, and the engine's cost per sample [us]."""
+    n = len(log)
+    if not n:
         return None, 0.0
-    engine = Engine(cfg)
-    outs, restarts = [], []
-    seg: list = []
     t0 = time.perf_counter()
-    for c in calls + [None]:
-        if c is not None:
-            seg.append(c)
-            continue
-        if seg:
-            outs.extend(engine.run(seg))
-            seg = []
-        if engine.t is not None:
-            restarts.append(engine.t)
-            engine.restart()
-    us = 1e6 * (time.perf_counter() - t0) / len(samples)
-    n = len(samples)
-    t = np.fromiter((s[0] for s in samples), float, n)
-    P = np.array([s[1] for s in samples], dtype=float)
-    V = np.array([s[2] for s in samples], dtype=float)
-    pd = np.full((n, 3), np.nan)
-    ad = np.zeros((n, 3))
-    att = np.full((n, 3), np.nan)
-    for k, s in enumerate(samples):
-        ref = s[3]
-        if ref.position is not None:
-            pd[k] = ref.position
-        if ref.acceleration is not None:
-            ad[k] = ref.acceleration
-        if s[4] is not None:
-            att[k] = s[4][:3]
-    restarts.extend(float(o.t) for o in outs if o.restarted)
-    track = Track(sysid, t, P, V, pd, ad, att,
-                  np.fromiter((o.flag for o in outs), int, n),
-                  np.fromiter((o.compensated for o in outs), bool, n),
-                  np.fromiter((o.compensating for o in outs), bool, n),
-                  np.array([o.F_hat for o in outs]), np.array([o.u_c for o in outs]),
-                  np.array([o.e_p for o in outs]), np.array([o.x_tilde for o in outs]),
-                  np.fromiter((o.r for o in outs), float, n),
-                  np.array([o.upper for o in outs]), np.array([o.lower for o in outs]),
-                  sorted(set(restarts)))
+    res = Engine(cfg).run_log(log)
+    us = 1e6 * (time.perf_counter() - t0) / n
+    pd = log.ref_p[log.ref]
+    ad = np.nan_to_num(log.ref_a[log.ref], nan=0.0)
+    # where the chain restarted: the first sample after each restart the guard made (a
+    # pause, a reboot) and each sample the engine restarted at itself (a gap, time back)
+    guard_restarts = log.ev_before[(log.ev_ref == RESTART) & (log.ev_before < n)]
+    restarts = set(log.t[guard_restarts].tolist()) | set(res.t[res.restarted].tolist())
+    track = Track(sysid, res.t.copy(), log.p.copy(), log.v.copy(), pd, ad, log.att[:, :3].copy(),
+                  res.flag, res.compensated, res.compensating, res.F_hat, res.u_c, res.e_p, res.x_tilde,
+                  res.r, res.upper, res.lower, sorted(restarts))
     return track, us

@@ -54,7 +54,7 @@ def test_messy_log_is_analysed_and_explained(logs, capsys):
     assert rc == 0, err
     assert "MAVLink 1" in out and "MAVLink 2" in out
     assert "1 reboot" in out
-    assert "gaps > 0.5 s" in out
+    assert "> 0.5 s between analysed samples" in out
     assert "Vehicle 2" in out  # the second system is reported
     assert "Traceback" not in err
 
