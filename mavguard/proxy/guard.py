@@ -294,7 +294,8 @@ class Guard:
         time, on the file's clock) makes the same ones: a sample waiting for its
         ATTITUDE is estimated on as soon as that ATTITUDE is handled, or before the
         first entry received after its deadline, or when the next sample of its
-        vehicle arrives; none is dropped.
+        vehicle arrives; none is dropped (except the one waiting when the vehicle
+        reboots: it is on the old clock).
         """
         t_start = self.busy_since = self.clock()
         self._in_batch = True
@@ -511,6 +512,8 @@ class Guard:
         v.attitude = None
         v.attitude_prev = None
         v.ref_t = None  # the old stamps are on the old clock
+        v.ref = None  # and a rebooted autopilot has forgotten the setpoint: wait for the next
+        v.ref_problem = None
         v.requested_at = None
         self._waiting.pop(v.sysid, None)
         self._wait_deadline.pop(v.sysid, None)

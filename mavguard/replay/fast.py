@@ -904,6 +904,7 @@ class _Pass:
                         hist.clear()
                         att = prev = -1
                         ref_t = None
+                        ref, ref_problem = -1, None
                         w_row = -1
                         event("reboot", f"mavguard: vehicle rebooted (time_boot {last:.1f} -> {t:.1f} s)",
                               "warning", None, statustext=True)

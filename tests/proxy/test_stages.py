@@ -192,6 +192,20 @@ def test_attitude_of_the_same_time_is_awaited_then_extrapolated():
     assert engines[0].calls[-1][3][0] == pytest.approx(0.2)  # rate 0 sample kept (first of t = 1.0)
 
 
+def test_after_a_reboot_the_estimator_waits_for_a_new_setpoint():
+    h, _, engines = make("monitor")
+    h.from_vehicle(heartbeat())
+    fly(h, 1.0, 2.0)
+    v = h.guard.vehicles[1]
+    assert v.active and len(engines[0].calls) > 0
+    n = len(engines[0].calls)
+    fly(h, 0.1, 0.5, with_setpoint=False)  # rebooted: the old setpoint is not the reference
+    assert v.reboots == 1 and not v.active and v.pause_reason == "no setpoint from the GCS yet"
+    assert len(engines[0].calls) == n
+    fly(h, 0.5, 1.0)
+    assert v.active and len(engines[0].calls) > n
+
+
 def test_out_of_order_sample_is_dropped_not_a_reboot():
     h, _, engines = make("monitor")
     h.from_vehicle(heartbeat())
