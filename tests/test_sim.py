@@ -174,3 +174,45 @@ def test_ten_minutes_of_noisy_nominal_flight_with_bounded_auds_raise_no_attack_f
     g = guard_for(sc, guard("rigid-body"), True, None)
     res = run_arm(sc, g, GAINS, "none", "rigid-body", noise=True)
     assert not [f for f in res.flags if f["flag"] in (ATTACK, AUD_AND_ATTACK)], res.flags[:10]
+
+
+class _Stalled:
+    """The scenario's trajectory with the GCS silent over [t0, t0 + gap): the vehicle
+    holds the last setpoint (velocity feed-forward and all), then the reference jumps."""
+
+    def __init__(self, traj, t0, gap):
+        self.traj, self.t0, self.gap = traj, t0, gap
+
+    def at(self, t):
+        return self.traj.at(t)
+
+    def setpoint(self, t):
+        return self.traj.setpoint(self.t0 if self.t0 <= t < self.t0 + self.gap else t)
+
+
+@pytest.mark.parametrize("plant", ["point-mass", "rigid-body"])
+@pytest.mark.parametrize("gap", [0.25, 0.5])
+def test_a_gap_in_the_gcs_setpoints_is_not_an_aud(plant, gap):
+    """The vehicle did what it was told: no flag, although |e_p| exceeds eps (a
+    tracking-error-only AUD verdict would flag it; docs/theory.md, section 6)."""
+    sc = load_scenario("paper-bias")
+    sc.duration = 8.0
+    sc.attack = NoAttack()
+    sc.trajectory = _Stalled(sc.trajectory, 3.0, gap)
+    trace = []
+    res = run_arm(sc, guard(plant), GAINS, "none", plant, trace=trace)
+    worst = max(float(np.linalg.norm(s["e_p"])) for s in trace if s["t"] >= 3.0)
+    assert worst > 2 * 0.05  # the gap does take the vehicle off the reference
+    assert [f["flag"] for f in res.flags] == [SAFE], res.flags
+
+
+def test_a_bounded_aud_along_the_input_channel_is_still_an_aud():
+    """The other side of the F_hat condition: a force the vehicle did not command,
+    small enough for the interval observer (r <= 0), raises flag 2."""
+    sc = load_scenario("paper-bias")
+    sc.duration = 8.0
+    sc.attack = NoAttack()
+    sc.disturbances = DisturbanceSchedule([DisturbanceWindow((0.6, -0.4, 0.0), 3.0, 8.0)])
+    res = run_arm(sc, guard("rigid-body"), GAINS, "none", "rigid-body")
+    assert sequence(res.flags) == [SAFE, AUD], res.flags
+    assert res.flags[1]["t"] - 3.0 < 1.0

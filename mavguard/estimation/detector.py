@@ -18,10 +18,19 @@ Two defects, both fixed here (docs/theory.md, section 6):
    predicts the vehicle's motion from the setpoint the guard forwarded, and the
    attacker's offset keeps the vehicle from obeying it.  (The RAO's F_hat is not
    used as evidence: it also absorbs the AUD's component along B.)
+3. A tracking error alone is not an AUD.  When the GCS's setpoints pause (a stalled
+   GCS, a lossy radio) the vehicle holds the last one, velocity feed-forward and
+   all, and drifts off it; when they resume the reference jumps.  The vehicle did
+   what it was told, yet |e_p| exceeds eps for as long as that lasts.  An AUD along
+   B is a force the vehicle did not command, and F_hat sees it (it absorbs it, see
+   2.); the tracking-error rule therefore also needs |F_hat| above f, the force
+   that can hold e_p at eps/2 against the position loop: f = kp_min eps / 2
+   (steady state of e_p'' = -kp e_p - kv e_p' + d).
 
 Verdict per sample:
     attack   = r > 0, persistent
-    aud      = |x_tilde_p| > eps_x persistent, or |e_p| > eps persistent without attack
+    aud      = |x_tilde_p| > eps_x persistent, or |e_p| > eps and |F_hat| > f
+               persistent without attack
     flag     = 3 if attack and aud, 1 if attack, 2 if aud, 0 otherwise
     compensated = attack and the guard is compensating and |e_p| <= eps
 
@@ -29,7 +38,7 @@ Persistence (hysteresis): a condition must hold for ``t_on`` seconds of vehicle
 time to become true and be absent for ``t_off`` seconds to become false, so one
 noisy sample cannot flip the verdict.
 
-Noise: e_p and x_tilde_p (vectors) are low-pass filtered (time constant ``tau``)
+Noise: e_p, x_tilde_p and F_hat (vectors) are low-pass filtered (time constant ``tau``)
 before their norms meet the thresholds.  A first-order filter sampled every dt,
 k = 1 - exp(-dt / tau), leaves white noise of std s with std s sqrt(k / (2 - k)); the
 norm of three such axes stays below 5 sqrt(3) of that with overwhelming
@@ -107,6 +116,9 @@ class DetectorConfig:
     t_on: float = 0.06  # persistence to raise a condition [s]
     t_off: float = 0.5  # persistence to clear it [s]
     warmup: float = 1.0  # no verdict during the first seconds after a (re)start [s]
+    # |F_hat| that makes a tracking error an AUD [m/s^2]; None: kp_min * eps / 2
+    # (the engine knows kp), 0 without a model
+    f_eps: float | None = None
 
 
 def noise_threshold(eps: float, sigma: float, dt: float, tau: float) -> float:
@@ -118,14 +130,25 @@ def noise_threshold(eps: float, sigma: float, dt: float, tau: float) -> float:
 
 
 class Detector:
-    """``update(dt, e_p, x_tilde, r, compensating)`` -> flag; keeps the evidence."""
+    """``update(dt, e_p, x_tilde, r, compensating, F_hat)`` -> flag; keeps the evidence.
 
-    def __init__(self, config: DetectorConfig | None = None, sigma_p: float = 0.0, rate: float = 50.0):
+    ``kp_min``: the smallest position gain of the vehicle model, for the default
+    F_hat threshold (module doc, 3.).  ``F_hat`` None in ``update``: no force
+    condition on the tracking-error rule (the paper's Eq. 28 reading).
+    """
+
+    def __init__(self, config: DetectorConfig | None = None, sigma_p: float = 0.0, rate: float = 50.0,
+                 kp_min: float | None = None):
         self.cfg = config or DetectorConfig()
         c = self.cfg
-        self.thresholds = {"eps": noise_threshold(c.eps, sigma_p, 1.0 / rate, c.tau),
+        eps = noise_threshold(c.eps, sigma_p, 1.0 / rate, c.tau)
+        if c.f_eps is not None:
+            f = float(c.f_eps)
+        else:
+            f = 0.5 * float(kp_min) * eps if kp_min is not None else 0.0
+        self.thresholds = {"eps": eps,
                            "eps_x": noise_threshold(c.eps_x, sigma_p, 1.0 / rate, c.tau),
-                           "r": c.r_threshold}
+                           "r": c.r_threshold, "f": f}
         c = self.cfg
         self._attack = Persistent(c.t_on, c.t_off)
         self._uio = Persistent(c.t_on, c.t_off)
@@ -138,8 +161,10 @@ class Detector:
         self._track.reset()
         self.ep_f = 0.0
         self.xt_f = 0.0
+        self.fh_f = 0.0
         self._ep = [0.0, 0.0, 0.0]
         self._xt = [0.0, 0.0, 0.0]
+        self._fh = [0.0, 0.0, 0.0]
         self.flag = SAFE
         self.compensated = False
         self.attack = False
@@ -152,7 +177,7 @@ class Detector:
         """Past the warm-up: verdicts (and compensation) may start."""
         return self.elapsed >= self.cfg.warmup - 1e-9
 
-    def update_many(self, dt: float, e_p, x_tilde, r):
+    def update_many(self, dt: float, e_p, x_tilde, r, F_hat=None):
         """``update`` for N samples every ``dt`` seconds (the engine's linear path).
         Requires ``armed``.  Returns per sample: the flags, the attack evidence (r above
         its threshold), the attack condition and the filtered |e_p|; ``compensated`` is
@@ -171,7 +196,13 @@ class Detector:
         ev = np.asarray(r) > th["r"]
         att = self._attack.run(dt, ev)
         uio = self._uio.run(dt, xt_n > th["eps_x"])
-        track = self._track.run(dt, ep_n > th["eps"])
+        off_track = ep_n > th["eps"]
+        if F_hat is not None:
+            fh = _ema(np.asarray(F_hat, dtype=float), np.array(self._fh), a, k)
+            fh_n = np.sqrt((fh * fh).sum(axis=1))
+            off_track &= fh_n > th["f"]
+            self._fh, self.fh_f = fh[-1].tolist(), float(fh_n[-1])
+        track = self._track.run(dt, off_track)
         flags = [(AUD_AND_ATTACK if u else ATTACK) if at else (AUD if (u or tr) else SAFE)
                  for at, u, tr in zip(att, uio, track)]
         self.elapsed += dt * n
@@ -183,7 +214,7 @@ class Detector:
         self.flag = flags[-1]
         return flags, ev, att, ep_n
 
-    def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool) -> int:
+    def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool, F_hat=None) -> int:
         c = self.cfg
         self.elapsed += dt
         k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
@@ -193,13 +224,18 @@ class Detector:
             xt[i] += k * (float(x_tilde[i]) - xt[i])
         self.ep_f = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
         self.xt_f = math.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
+        if F_hat is not None:
+            fh = self._fh
+            for i in range(3):
+                fh[i] += k * (float(F_hat[i]) - fh[i])
+            self.fh_f = math.sqrt(fh[0] * fh[0] + fh[1] * fh[1] + fh[2] * fh[2])
         if not self.armed:
             return self.flag
         th = self.thresholds
         self.evidence = r > th["r"]
         self.attack = self._attack.update(dt, self.evidence)
         uio = self._uio.update(dt, self.xt_f > th["eps_x"])
-        track = self._track.update(dt, self.ep_f > th["eps"])
+        track = self._track.update(dt, self.ep_f > th["eps"] and (F_hat is None or self.fh_f > th["f"]))
         self.aud = uio or (track and not self.attack)
         if self.attack:
             self.flag = AUD_AND_ATTACK if uio else ATTACK

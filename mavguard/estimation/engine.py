@@ -318,7 +318,7 @@ class Engine:
         self.kf = None
         if config.estimator == "lagaware":
             self.kf = [AxisModel(m.lag.wn[i], m.lag.zeta[i], config.attack_omega, config.lagaware) for i in range(3)]
-        self.detector = Detector(config.detector, config.sigma_p, config.rate)
+        self.detector = Detector(config.detector, config.sigma_p, config.rate, float(np.min(m.kp)))
         self._build()
         self.t: Optional[float] = None
         self.u_c = np.zeros(3)
@@ -529,7 +529,7 @@ class Engine:
         # r = max{max(y - n - xu), max(xl - y - n)}   (Property 4)
         r = float((np.maximum(x - upper, lower - x) - self.n_bar).max())
         e_p = x[:3] - ref.position if ref.position is not None else np.zeros(3)
-        flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating)
+        flag = self.detector.update(dt, e_p, x_tilde, r, self.compensating, F_hat)
         self._compensate(dt, x, a0, F_hat, x_tilde)
         self._w = w
         self._x = x
@@ -696,7 +696,7 @@ class Engine:
         a0 = Xs[:m, self.s_lr] @ self._Cl.T + U0[:m] @ self._Dl.T
         Fh = Fh[:m]
         Fpred = self._predicted_many(Xs[:m], key * 1e-6)
-        flags, ev, att, ep_f = det.update_many(key * 1e-6, EP, x_tilde, r)
+        flags, ev, att, ep_f = det.update_many(key * 1e-6, EP, x_tilde, r, Fh)
         comp, comp_before, uc, sig = self._compensate_many(key * 1e-6, Xm, a0, Fh, Fpred, ev, att, x_tilde)
         compd = np.asarray(att, bool) & comp_before & (ep_f <= det.thresholds["eps"])
         res.put_many(k0, Tr, flags, compd, comp, Fh, uc, EP, x_tilde, r, up, lo, sig)

@@ -65,3 +65,29 @@ def test_thresholds_rise_with_the_telemetry_noise():
         d.update(0.02, rng.normal(0, 0.02, 3), np.r_[rng.normal(0, 0.02, 3), 0, 0, 0], -1.0, False)
         worst = max(worst, d.ep_f, d.xt_f)
     assert worst < d.thresholds["eps"]
+
+
+def test_a_tracking_error_the_vehicle_was_told_to_make_is_not_an_aud():
+    """e_p above eps with F_hat ~ 0 (a held setpoint) is safe; with F_hat above f
+    (a force the vehicle did not command) it is an AUD."""
+    big = np.array([0.2, 0.0, 0.0])
+    d = Detector(DetectorConfig(warmup=0.0), kp_min=6.0)
+    assert d.thresholds["f"] == pytest.approx(0.5 * 6.0 * 0.05)
+    flags = [d.update(0.02, big, Z6, -1.0, False, np.array([0.01, 0.0, 0.0])) for _ in range(40)]
+    assert set(flags) == {SAFE}
+    flags = [d.update(0.02, big, Z6, -1.0, False, np.array([0.0, 0.3, 0.0])) for _ in range(40)]
+    assert flags[-1] == AUD
+    # one sample of F_hat (the reference jump at the end of a pause) is filtered out
+    d.reset()
+    flags = [d.update(0.02, big, Z6, -1.0, False, np.array([0.5 if k == 10 else 0.0, 0.0, 0.0]))
+             for k in range(40)]
+    assert set(flags) == {SAFE}
+    # the vectorised path agrees
+    d2 = Detector(DetectorConfig(warmup=0.0), kp_min=6.0)
+    F = np.zeros((40, 3))
+    F[10, 0] = 0.5
+    F[20:, 1] = 0.3
+    f2, _, _, _ = d2.update_many(0.02, np.tile(big, (40, 1)), np.zeros((40, 6)), -np.ones(40), F)
+    d3 = Detector(DetectorConfig(warmup=0.0), kp_min=6.0)
+    f3 = [d3.update(0.02, big, Z6, -1.0, False, F[k]) for k in range(40)]
+    assert list(f2) == f3 and f3[-1] == AUD and f3[15] == SAFE
