@@ -66,8 +66,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--no-rate-requests", action="store_true",
                    help="do not ask the vehicle for telemetry rates (only check and warn)")
     p.add_argument("--max-behind", type=float, default=0.1, metavar="S",
-                   help="fail-open when a telemetry sample is older than S vehicle seconds when the "
-                        "estimator gets to it")
+                   help="fail-open when the telemetry samples are older than S vehicle seconds when "
+                        "the estimator gets to them and stay so while it works for S vehicle seconds "
+                        "(a burst of late samples after a stall is not enough: it catches up at once)")
     p.add_argument("--pipeline", choices=("inline", "thread"), default="inline",
                    help="run the stages in the forwarding thread once a burst has been forwarded "
                         "(inline), or in a worker thread (docs/proxy.md has the measurements)")

@@ -17,7 +17,7 @@ refresh the guard sends itself is reported to the engine (``Engine.forwarded``),
 arrival order with the samples, so its observers expect what the vehicle really got.
 
 Fail-open: whenever the correction cannot be trusted or delivered -- the engine
-raised, it fell behind by more than ``max_behind`` vehicle seconds, the stages
+raised, it stayed more than ``max_behind`` vehicle seconds behind for as long, the stages
 stalled, a signed setpoint could not be re-signed -- the vehicle goes fail-open: the
 hot path forwards the GCS's setpoints unchanged (and the engine hears that through
 ``forwarded``, so its model stays true), and the alert stage says so.  After
@@ -103,13 +103,24 @@ class DetectStage:
             v.pause_reason = None
             v.started_t = smp.t
             g.event("estimator_running", f"estimator running ({v.engine_mode})", "info", v)
-        # behind? the age of the sample, in vehicle time, when its processing starts
+        # behind? the age of the sample, in vehicle time, when its processing starts.
+        # Fail-open only when the samples stay late while the estimator works through
+        # them for max_behind (vehicle time, on the guard's clock): a process that
+        # stalled (a scheduling hiccup on a loaded machine, a collection) finds a burst
+        # of late samples and estimates on them in a few ms; the estimate is current
+        # again by the next setpoint, and dropping the correction then would only let
+        # the attack through.  An estimator that cannot keep up stays late.
         age = (now - smp.wall) * v.clock.speed
-        if age > opts.max_behind and v.engine_mode == "compensate":
-            v.healthy_since = None
-            if v.fail_open is None:
-                g.fail_open(v, f"estimator {age * 1000:.0f} ms behind the telemetry")
-                g._take_notices()
+        if age > opts.max_behind:
+            if v.behind_since is None:
+                v.behind_since = now
+            if v.engine_mode == "compensate":
+                v.healthy_since = None
+                if v.fail_open is None and (now - v.behind_since) * v.clock.speed >= opts.max_behind:
+                    g.fail_open(v, f"estimator {age * 1000:.0f} ms behind the telemetry")
+                    g._take_notices()
+        else:
+            v.behind_since = None
         att = smp.attitude if g.use_attitude else None
         t0 = time.perf_counter()
         try:

@@ -91,7 +91,7 @@ class GuardOptions:
     sysid: int = 255  # identity of the frames the guard sends to the vehicle
     compid: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER; to the GCS: (vehicle sysid, compid)
     request_rates: bool = True
-    max_behind: float = 0.1  # vehicle s: a sample older than this when processed -> fail-open
+    max_behind: float = 0.1  # vehicle s: samples older than this when processed, for as long -> fail-open
     stall: float = 0.25  # wall s: the estimator busy this long on one batch -> fail-open
     max_queue: int = 20000  # entries waiting for the stages; beyond: dropped, fail-open
     ref_timeout: float = 1.0  # vehicle s without a setpoint: the reference stopped
@@ -512,6 +512,7 @@ class Guard:
         v.attitude = None
         v.attitude_prev = None
         v.ref_t = None  # the old stamps are on the old clock
+        v.behind_since = None
         v.ref = None  # and a rebooted autopilot has forgotten the setpoint: wait for the next
         v.ref_problem = None
         v.requested_at = None

@@ -253,6 +253,7 @@ class VehicleState:
     fail_open: Optional[str] = None  # reason, while forwarding unchanged despite compensate mode
     fail_open_since: Optional[float] = None
     healthy_since: Optional[float] = None
+    behind_since: Optional[float] = None  # guard clock when a run of late samples began
     disabled_until: float = 0.0  # wall: estimation off after repeated errors
     pending_wall: Optional[float] = None  # wall time of the oldest unprocessed sample (hot loop)
     # rate requests

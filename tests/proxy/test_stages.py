@@ -379,17 +379,41 @@ def test_repeated_errors_switch_estimation_off_for_a_while():
     assert h.events("estimator_disabled")
 
 
-def test_falling_behind_fails_open():
+def _late(h, t, late):
+    """A sample of vehicle time ``t`` that waited ``late`` wall s (the clock runs at real time)."""
+    h.guard.process([(VEHICLE, time.time_ns(), h.clock() - late, split(lpn(t)))])
+    h.guard.idle(h.clock() + 0.003)  # no ATTITUDE came: the loop hands it over at its deadline
+
+
+def test_staying_behind_fails_open():
     h, comp, _ = make("compensate", schedule=[(1.0, 1, True)], max_behind=0.1)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.2)
     v = h.guard.vehicles[1]
     assert v.compensating
-    # a sample that waited 0.3 wall s (the clock runs at real time): 300 ms behind
-    h.guard.process([(VEHICLE, time.time_ns(), h.clock() - 0.3, split(lpn(1.2)))])
-    h.guard.idle(h.clock())  # no ATTITUDE came: the loop hands it over at its deadline
-    assert v.fail_open and "behind" in v.fail_open
+    t0 = h.clock()
+    k = 0
+    while not v.fail_open:  # 0.3 s behind on every sample: the estimator cannot keep up
+        _late(h, 1.2 + 0.02 * k, 0.3)
+        h.clock.t += 0.02  # and the guard gets to the next one no sooner
+        k += 1
+        assert k < 100
+    assert h.clock() - t0 >= 0.1  # late for max_behind of the guard's time (real time here)
+    assert "behind" in v.fail_open
     assert _rewrite(comp, h, setpoint())[1] is None
+
+
+def test_a_burst_of_late_samples_after_a_stall_does_not_fail_open():
+    h, comp, _ = make("compensate", schedule=[(1.0, 1, True)], max_behind=0.1)
+    h.from_vehicle(heartbeat())
+    fly(h, 1.0, 1.2)
+    v = h.guard.vehicles[1]
+    for k in range(20):  # the process stalled 0.3 s: a burst of late samples, estimated at once ...
+        h.clock.t += 0.0003
+        _late(h, 1.2 + 0.02 * k, 0.3)
+    _late(h, 1.6, 0.0)  # ... and it is current again
+    assert v.fail_open is None and v.behind_since is None
+    assert _rewrite(comp, h, setpoint())[1] is not None  # still compensating
 
 
 def test_a_stage_that_raises_does_not_stop_the_others():
