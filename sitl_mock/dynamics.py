@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import random
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
@@ -185,7 +186,7 @@ def attitude_target(a_cmd: Sequence[float], yaw: float, params: Params) -> tuple
     return phi, theta, math.sqrt(fx * fx + fy * fy + fz * fz)
 
 
-class Plant:
+class Plant(ABC):
     """Common interface: a setpoint in, ``step(dt)`` to advance, ``state`` out."""
 
     def __init__(self, params: Optional[Params] = None, position: Sequence[float] = (0.0, 0.0, 0.0),
@@ -228,12 +229,14 @@ class Plant:
         for _ in range(n):
             self.step(h)
 
-    def step(self, dt: float) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def step(self, dt: float) -> None:
+        """Advance by ``dt`` seconds."""
 
     @property
-    def state(self) -> State:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def state(self) -> State:
+        """The state now."""
 
 
 class PointMass(Plant):

@@ -34,6 +34,7 @@ import select
 import struct
 import sys
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -379,7 +380,7 @@ class VehicleConfig:
 # Faces
 # --------------------------------------------------------------------------------------
 
-class Face:
+class Face(ABC):
     """What differs between autopilots.  Behaviours: hold, external, takeoff, land, rtl."""
 
     name = "generic"
@@ -394,8 +395,9 @@ class Face:
     def mode_names(self) -> list[str]:
         return list(self.MODES)
 
-    def custom_mode(self, mode: str) -> int:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def custom_mode(self, mode: str) -> int:
+        """HEARTBEAT custom_mode of ``mode``."""
 
     def behaviour(self, mode: str) -> str:
         return self.MODES[mode][1]

@@ -22,6 +22,7 @@ import errno
 import ipaddress
 import socket
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -91,7 +92,7 @@ def _open_error(url: str, port: int, host: str, exc: OSError) -> LinkError:
     return LinkError(f"cannot open {url}: {exc.strerror}")
 
 
-class Transport:
+class Transport(ABC):
     """One non-blocking UDP socket.  ``recv()`` -> [(datagram, address)], ``send(data)``."""
 
     endpoint: Endpoint
@@ -117,25 +118,30 @@ class Transport:
         return self.sock.getsockname()[:2]
 
     @property
+    @abstractmethod
     def url(self) -> str:
-        raise NotImplementedError
+        """The URL of this end, in pymavlink's form."""
 
     @property
+    @abstractmethod
     def peers(self) -> list[Address]:
-        raise NotImplementedError
+        """The addresses datagrams go to."""
 
     def fileno(self) -> int:
         return self.sock.fileno()
 
     # -- I/O ---------------------------------------------------------------------------
+    @abstractmethod
     def recv(self, limit: int = 64) -> list[tuple[bytes, Address]]:
-        raise NotImplementedError
+        """Up to ``limit`` waiting datagrams with their senders; never blocks."""
 
+    @abstractmethod
     def recv_one(self) -> Optional[bytes]:
-        raise NotImplementedError
+        """One waiting datagram (None: nothing waits); never blocks."""
 
+    @abstractmethod
     def send(self, data: bytes) -> None:
-        raise NotImplementedError
+        """Send ``data`` to the peers; never blocks."""
 
     def close(self) -> None:
         self.sock.close()
