@@ -809,6 +809,20 @@ class _Pass:
                 event("estimator_running", "estimator running (monitor)", "info", t_vehicle)
             return True, None, stepped
 
+        def dispatch():
+            """DetectStage.sample for the waiting sample: pause with a reason, or step."""
+            nonlocal active, pause_reason, stepped
+            reason = (idle_reason if not following else
+                      (ref_problem or "no setpoint from the GCS yet") if w_ref < 0 else
+                      "setpoints stopped" if w_ref_t is None or w_t - w_ref_t > ref_timeout else None)
+            active, pause_reason, stepped = detect(reason, active, pause_reason, stepped, ck_t)
+            if reason is None:
+                st_lpn.append(w_row)
+                st_att.append(att)
+                st_prev.append(prev)
+                st_ref.append(w_ref)
+                stepped = True
+
         # the vehicle (VehicleState) and its detect-stage state
         exists = False
         compid = autopilot = mav_type = base_mode = custom_mode = None
@@ -838,16 +852,7 @@ class _Pass:
                     st_prev.append(prev)
                     st_ref.append(w_ref)
                 else:
-                    reason = (idle_reason if not following else
-                              (ref_problem or "no setpoint from the GCS yet") if w_ref < 0 else
-                              "setpoints stopped" if w_ref_t is None or w_t - w_ref_t > ref_timeout else None)
-                    active, pause_reason, stepped = detect(reason, active, pause_reason, stepped, ck_t)
-                    if reason is None:
-                        st_lpn.append(w_row)
-                        st_att.append(att)
-                        st_prev.append(prev)
-                        st_ref.append(w_ref)
-                        stepped = True
+                    dispatch()
                 w_row = -1
                 ready = False
             if kind == _ATT:
@@ -925,16 +930,7 @@ class _Pass:
                 if ref >= 0 and ref_t is None:
                     ref_t = t  # a setpoint that came before the vehicle clock was known
                 if w_row >= 0:  # the previous sample: on what it has
-                    reason = (idle_reason if not following else
-                              (ref_problem or "no setpoint from the GCS yet") if w_ref < 0 else
-                              "setpoints stopped" if w_ref_t is None or w_t - w_ref_t > ref_timeout else None)
-                    active, pause_reason, stepped = detect(reason, active, pause_reason, stepped, ck_t)
-                    if reason is None:
-                        st_lpn.append(w_row)
-                        st_att.append(att)
-                        st_prev.append(prev)
-                        st_ref.append(w_ref)
-                        stepped = True
+                    dispatch()
                 w_row, w_t, w_ref, w_ref_t, w_dpos, w_D = row, t, ref, ref_t, lpn_dpos[row], lpn_D[row]
                 ready = not use_att or att < 0 or att_t[att] >= t or wall >= w_D
             elif kind == _GSP:
@@ -960,15 +956,7 @@ class _Pass:
                     idle_reason = (f"vehicle in {mode_name(autopilot, mav_type, custom_mode)}"
                                    f"{'' if armed else ', disarmed'}: not tracking setpoints")
         if w_row >= 0:  # Guard.done
-            reason = (idle_reason if not following else
-                      (ref_problem or "no setpoint from the GCS yet") if w_ref < 0 else
-                      "setpoints stopped" if w_ref_t is None or w_t - w_ref_t > ref_timeout else None)
-            active, pause_reason, stepped = detect(reason, active, pause_reason, stepped, ck_t)
-            if reason is None:
-                st_lpn.append(w_row)
-                st_att.append(att)
-                st_prev.append(prev)
-                st_ref.append(w_ref)
+            dispatch()
 
         vehicles = {}
         if autopilot is not None or st_lpn or ev_t:
