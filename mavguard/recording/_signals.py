@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import signal
 import threading
+from abc import ABC, abstractmethod
 from contextlib import contextmanager
 
-__all__ = ["signals_deferred"]
+__all__ = ["signals_deferred", "DeferredClose"]
 
 _SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP"))
                  if s is not None)
@@ -68,3 +69,52 @@ def signals_deferred():
                 handler(signum, None)
             elif handler == signal.SIG_DFL:
                 signal.raise_signal(signum)
+
+
+class DeferredClose(ABC):
+    """The close both recorders share: safe to call from a signal handler.
+
+    A writing method marks itself busy (``self._busy = True``, then ``_done()`` in its
+    ``finally``); a ``close`` that a handler calls meanwhile is deferred to that
+    ``_done``, so the file always ends at a record boundary (and a handler that then
+    raises still gets the close).  Subclasses write their ending in ``_finish``.
+    """
+
+    _closed = False
+    _busy = False
+    _close_pending = False
+
+    def _done(self) -> None:
+        self._busy = False
+        if self._close_pending:
+            self._close_now()
+
+    def close(self) -> None:
+        """Write everything out and close; idempotent, and safe from a signal handler."""
+        if self._closed:
+            return
+        if self._busy:
+            self._close_pending = True
+            return
+        self._close_now()
+
+    def _close_now(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._close_pending = False
+        self._finish()
+
+    @abstractmethod
+    def _finish(self) -> None:
+        """Write the ending and close the file (the flags are already set)."""
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -49,7 +49,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from mavguard.protocol import Frame
 
-from ._signals import signals_deferred
+from ._signals import DeferredClose, signals_deferred
 from .errors import McapReadError
 from .schemas import (
     DEFAULT_DIALECT,
@@ -116,7 +116,7 @@ def _dumps(payload: Mapping) -> bytes:
 
 # --- writing --------------------------------------------------------------------
 
-class McapRecorder:
+class McapRecorder(DeferredClose):
     """Record raw frames and decoded guard data to one MCAP file.
 
     ``target`` is a path (created, truncated) or a binary stream (never closed).
@@ -181,9 +181,6 @@ class McapRecorder:
         self._pending: list[tuple[int, int, bytes, int]] = []
         self._seq: dict[int, int] = {}
         self._last_flush = time.monotonic()
-        self._closed = False
-        self._busy = False
-        self._close_pending = False
         self._poisoned = False
         #: messages accepted per topic; calls refused after close
         self.counts: dict[str, int] = {t: 0 for t in (*FRAME_TOPICS.values(), *SCHEMAS)}
@@ -224,9 +221,7 @@ class McapRecorder:
             self.counts[FRAME_TOPICS[direction]] += 1
             self._maybe_flush()
         finally:
-            self._busy = False
-            if self._close_pending:
-                self._close_now()
+            self._done()
         return seq
 
     def record(self, topic: str, payload: Mapping[str, Any], t_ns: Optional[int] = None,
@@ -261,9 +256,7 @@ class McapRecorder:
             self.counts[topic] += 1
             self._maybe_flush()
         finally:
-            self._busy = False
-            if self._close_pending:
-                self._close_now()
+            self._done()
         return True
 
     # --- conveniences -------------------------------------------------------------
@@ -331,30 +324,12 @@ class McapRecorder:
             with signals_deferred():
                 self._flush_now()
         finally:
-            self._busy = False
-            if self._close_pending:
-                self._close_now()
+            self._done()
 
-    def close(self) -> None:
-        """Write everything, the summary and the footer, and close; idempotent.
-
-        Safe from a signal handler: if it interrupted ``frame``/``record`` the
-        close is deferred to the end of that call.  If the writer itself was
-        interrupted by an exception, the file is closed without a footer and
-        keeps every complete chunk.
-        """
-        if self._closed:
-            return
-        if self._busy:
-            self._close_pending = True
-            return
-        self._close_now()
-
-    def _close_now(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close_pending = False
+    # close(): DeferredClose; from a signal handler that interrupted ``frame``/``record``
+    # it is deferred to the end of that call.  If the writer itself was interrupted by an
+    # exception, the file is closed without a footer and keeps every complete chunk.
+    def _finish(self) -> None:
         try:
             if not self._poisoned:
                 with signals_deferred():
@@ -369,22 +344,12 @@ class McapRecorder:
                 if self._owns:
                     self._file.close()
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Store an MCAP Metadata record (e.g. the gains or scenario in use)."""
         if self._closed or self._busy or self._poisoned:
             return
         with signals_deferred():
             self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
-
-    def __enter__(self) -> "McapRecorder":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def _fsync(f) -> None:

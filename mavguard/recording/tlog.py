@@ -53,7 +53,7 @@ from typing import BinaryIO, Iterator, NamedTuple, Optional, Union
 
 from mavguard.protocol import CrcStatus, Frame, split
 
-from ._signals import signals_deferred
+from ._signals import DeferredClose, signals_deferred
 from .errors import TlogError
 
 __all__ = [
@@ -105,7 +105,7 @@ def _frame_problem(frame: bytes) -> Optional[str]:
     return first.reason.value
 
 
-class TlogWriter:
+class TlogWriter(DeferredClose):
     """Append (timestamp, frame) records to a ``.tlog``.
 
     ``target`` is a path (created, or truncated) or a binary file object
@@ -140,9 +140,6 @@ class TlogWriter:
         self._buf = bytearray()
         self._pending = 0
         self._last_flush = time.monotonic()
-        self._closed = False
-        self._busy = False
-        self._close_pending = False
         #: records accepted, bytes written to the file (flushed), writes refused after close
         self.records = 0
         self.bytes_written = 0
@@ -190,9 +187,7 @@ class TlogWriter:
             ):
                 self._write_out()
         finally:
-            self._busy = False
-            if self._close_pending:
-                self._close_now()
+            self._done()
         return True
 
     def _write_out(self) -> None:
@@ -236,45 +231,16 @@ class TlogWriter:
         try:
             self._write_out()
         finally:
-            self._busy = False
-            if self._close_pending:
-                self._close_now()
+            self._done()
 
-    def close(self) -> None:
-        """Flush and close; idempotent.
-
-        Safe to call from a signal handler: if the handler interrupted ``write``,
-        the close is deferred until that record is complete, so the file always
-        ends at a record boundary.  (A handler that then raises still gets the
-        close, from ``write``'s ``finally``.)
-        """
-        if self._closed:
-            return
-        if self._busy:
-            self._close_pending = True
-            return
-        self._close_now()
-
-    def _close_now(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self._close_pending = False
+    # close(): DeferredClose; from a signal handler that interrupted ``write`` it is
+    # deferred until that record is complete, so the file ends at a record boundary.
+    def _finish(self) -> None:
         try:
             self._write_out()
         finally:
             if self._owns:
                 self._file.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    def __enter__(self) -> "TlogWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # --- reading -------------------------------------------------------------------
