@@ -52,7 +52,6 @@ import copy
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -62,10 +61,13 @@ from typing import Optional, Sequence, Union
 
 from sitl_mock.testing import (
     DEFAULT_DURATION,
+    ChildProcess,
     SitlProcess,
     SitlProcessError,
+    output_of,
     start_attacker,
     start_vehicle,
+    stopping_factory,
 )
 
 __all__ = [
@@ -88,7 +90,10 @@ def default_t0(speed: float) -> float:
 # --------------------------------------------------------------------------------------
 
 class GuardProcess(SitlProcess):
+    """``client_url``: where a GCS sends to reach the vehicle through the guard."""
+
     program = "mavguard proxy"
+    listen = "gcs"
 
     @property
     def gcs_url(self) -> str:
@@ -99,21 +104,8 @@ class GuardProcess(SitlProcess):
         return self.ready["vehicle"]
 
     @property
-    def port(self) -> int:
-        return int(self.gcs_url.rsplit(":", 1)[1])
-
-    @property
     def vehicle_port(self) -> int:
         return int(self.vehicle_url.rsplit(":", 1)[1])
-
-    @property
-    def client_url(self) -> str:
-        """Where a GCS sends to reach the vehicle through the guard (pymavlink form)."""
-        return f"udpout:127.0.0.1:{self.port}"
-
-    @property
-    def mavsdk_url(self) -> str:
-        return f"udpout://127.0.0.1:{self.port}"
 
 
 def guard_argv(vehicle: str, *, gcs: str = "udpin:127.0.0.1:0", mode: str = "monitor",
@@ -478,7 +470,7 @@ def mavproxy_argv(master: str, *, out: Union[str, Sequence[str]] = (),
     return argv + list(extra_args)
 
 
-class MavproxyProcess:
+class MavproxyProcess(ChildProcess):
     """MAVProxy started by ``start_mavproxy``: ``.pid``, ``.alive()``, ``.output()``, ``.stop()``.
 
     It runs in its own session with ``work_dir`` as its working directory and HOME, so
@@ -495,50 +487,16 @@ class MavproxyProcess:
         self.proc = subprocess.Popen(self.argv, cwd=work_dir, env=env, stdin=subprocess.DEVNULL,
                                      stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
 
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
     def output(self) -> str:
         """What it printed (stdout and stderr) so far."""
-        try:
-            self._out.flush()
-            self._out.seek(0)
-            return self._out.read().decode(errors="replace")
-        except ValueError:
-            return ""
+        return output_of(self._out)
 
     def stop(self, timeout: float = 10.0) -> Optional[int]:
         """SIGTERM to its process group (it then flushes and closes its logs), SIGKILL after
         ``timeout``; returns its exit status (MAVProxy 1.8.75 exits 1 after a clean stop)."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        self._terminate(timeout)
         self.returncode = self.proc.returncode
         return self.returncode
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            self.proc.wait(timeout=10)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
 
 
 def start_mavproxy(master: str, *, out: Union[str, Sequence[str]], work_dir: Union[str, Path],
@@ -571,27 +529,9 @@ if pytest is not None:
     @pytest.fixture
     def mavguard_stack():
         """Factory: ``mavguard_stack(**start_stack kwargs) -> Stack``; stopped at teardown."""
-        started: list[Stack] = []
-
-        def factory(**kwargs) -> Stack:
-            st = start_stack(**kwargs)
-            started.append(st)
-            return st
-
-        yield factory
-        for st in reversed(started):
-            st.stop()
+        yield from stopping_factory(start_stack)
 
     @pytest.fixture
     def mavguard_proxy():
         """Factory: ``mavguard_proxy(vehicle_url, **start_guard kwargs) -> GuardProcess``."""
-        started: list[GuardProcess] = []
-
-        def factory(vehicle: str, **kwargs) -> GuardProcess:
-            proc = start_guard(vehicle, **kwargs)
-            started.append(proc)
-            return proc
-
-        yield factory
-        for proc in reversed(started):
-            proc.stop()
+        yield from stopping_factory(start_guard)

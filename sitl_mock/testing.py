@@ -63,10 +63,66 @@ def _env() -> dict:
     return env
 
 
-class SitlProcess:
-    """A running ``sitl-mock`` program: its pid, ready line, and a clean stop."""
+def output_of(f) -> str:
+    """What a process wrote so far to the temporary file ``f``."""
+    try:
+        f.flush()
+        f.seek(0)
+        return f.read().decode(errors="replace")
+    except ValueError:  # closed
+        return ""
+
+
+class ChildProcess:
+    """A process these helpers started in its own session (``self.proc``): its pid, and a
+    stop by its process group (SIGTERM, SIGKILL after a timeout)."""
+
+    proc: subprocess.Popen
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def _signal(self, sig: int) -> None:
+        try:
+            os.killpg(self.proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def _terminate(self, timeout: float) -> None:
+        if self.proc.poll() is None:
+            self._signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self._signal(signal.SIGKILL)
+            self.proc.wait(timeout=10)
+
+    def stop(self, timeout: float = 10.0):
+        self._terminate(timeout)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+class SitlProcess(ChildProcess):
+    """A running ``sitl-mock`` program: its pid, ready line, and a clean stop.
+
+    ``listen`` names the ready-line field with the URL clients send to; ``port``,
+    ``client_url`` and ``mavsdk_url`` follow from it."""
 
     program = "?"
+    listen = "?"
 
     def __init__(self, argv: Sequence[str], ready_timeout: float = 20.0):
         self.argv = list(argv)
@@ -109,31 +165,24 @@ class SitlProcess:
                 return event
 
     @property
-    def pid(self) -> int:
-        return self.proc.pid
+    def port(self) -> int:
+        return _port(self.ready[self.listen])
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
+    @property
+    def client_url(self) -> str:
+        """Where a client sends to reach this process (pymavlink/MAVProxy form)."""
+        return f"udpout:127.0.0.1:{self.port}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        return f"udpout://127.0.0.1:{self.port}"
 
     def stderr_text(self) -> str:
-        try:
-            self._stderr.flush()
-            self._stderr.seek(0)
-            return self._stderr.read().decode(errors="replace")
-        except ValueError:
-            return ""
+        return output_of(self._stderr)
 
     def stop(self, timeout: float = 10.0) -> Optional[dict]:
         """SIGTERM (SIGKILL after ``timeout``); returns the final 'stopped' event or None."""
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.kill()
+        self._terminate(timeout)
         self._reader.join(timeout=5)
         while self.final is None:
             try:
@@ -150,65 +199,31 @@ class SitlProcess:
                 self.final = event
         return self.final
 
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.kill(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            self.proc.wait(timeout=10)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
 
 def _port(url: str) -> int:
     return int(url.rsplit(":", 1)[1])
 
 
 class VehicleProcess(SitlProcess):
+    """``client_url``: where a client sends to reach this vehicle."""
+
     program = "sitl-mock vehicle"
+    listen = "link"
 
     @property
     def link(self) -> str:
         return self.ready["link"]
 
-    @property
-    def port(self) -> int:
-        return _port(self.link)
-
-    @property
-    def client_url(self) -> str:
-        """Where a client sends to reach this vehicle (pymavlink/MAVProxy form)."""
-        return f"udpout:127.0.0.1:{self.port}"
-
-    @property
-    def mavsdk_url(self) -> str:
-        return f"udpout://127.0.0.1:{self.port}"
-
 
 class AttackerProcess(SitlProcess):
+    """``client_url``: where the ground side (mavguard, a client) sends to go through it."""
+
     program = "sitl-mock attacker"
+    listen = "upstream"
 
     @property
     def upstream(self) -> str:
         return self.ready["upstream"]
-
-    @property
-    def port(self) -> int:
-        return _port(self.upstream)
-
-    @property
-    def client_url(self) -> str:
-        """Where the ground side (mavguard, a client) sends to go through the attacker."""
-        return f"udpout:127.0.0.1:{self.port}"
-
-    @property
-    def mavsdk_url(self) -> str:
-        return f"udpout://127.0.0.1:{self.port}"
 
 
 def _csv(v: Iterable[float]) -> str:
@@ -415,32 +430,31 @@ try:
 except ImportError:  # the process helpers work without pytest
     pytest = None
 
+def stopping_factory(start: Callable):
+    """The body of a factory fixture: yields ``start`` wrapped so that every process it
+    starts is stopped (last first) when the test ends, pass or fail."""
+    started: list = []
+
+    def factory(*args, **kwargs):
+        proc = start(*args, **kwargs)
+        started.append(proc)
+        return proc
+
+    try:
+        yield factory
+    finally:
+        for proc in reversed(started):
+            proc.stop()
+
+
 if pytest is not None:
 
     @pytest.fixture
     def sitl_vehicle():
         """Factory: ``sitl_vehicle(autopilot, **start_vehicle kwargs) -> VehicleProcess``."""
-        started: list[SitlProcess] = []
-
-        def factory(autopilot: str = "px4", **kwargs) -> VehicleProcess:
-            proc = start_vehicle(autopilot, **kwargs)
-            started.append(proc)
-            return proc
-
-        yield factory
-        for proc in reversed(started):
-            proc.stop()
+        yield from stopping_factory(start_vehicle)
 
     @pytest.fixture
     def sitl_attacker():
         """Factory: ``sitl_attacker(downstream, **start_attacker kwargs) -> AttackerProcess``."""
-        started: list[SitlProcess] = []
-
-        def factory(downstream: str, **kwargs) -> AttackerProcess:
-            proc = start_attacker(downstream, **kwargs)
-            started.append(proc)
-            return proc
-
-        yield factory
-        for proc in reversed(started):
-            proc.stop()
+        yield from stopping_factory(start_attacker)
