@@ -47,15 +47,16 @@ def random_value(rng: random.Random, ftype: str, zero_bias: float = 0.3):
     return rng.randint(lo, hi)
 
 
-def random_message(rng: random.Random, cls=None):
-    """A pymavlink message of class ``cls`` (random class if None) with random fields."""
+def random_message(rng: random.Random, cls=None, *, text_min: int = 0, text_lo: int = 32):
+    """A pymavlink message of class ``cls`` (random class if None) with random fields;
+    char fields hold ``text_min``.. characters from ``text_lo``..126."""
     if cls is None:
         cls = dialect.mavlink_map[rng.choice(sorted(dialect.mavlink_map))]
     args = []
     for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
         n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
         if ftype == "char":
-            args.append(bytes(rng.randint(32, 126) for _ in range(rng.randint(0, n or 1))))
+            args.append(bytes(rng.randint(text_lo, 126) for _ in range(rng.randint(text_min, n or 1))))
         elif n:
             args.append([random_value(rng, ftype) for _ in range(n)])
         else:

@@ -14,61 +14,18 @@ from pymavlink.dialects.v20 import ardupilotmega as dialect
 from mavguard.protocol import frames
 from mavguard.protocol.crc import frame_crc
 
-KEY = bytes(range(32))
+from ..protocol.test_support import KEY, pack
+from ..protocol.test_support import random_message as _random_message
+
 #: 2023-11-14 22:13:20 UTC, in microseconds: a plausible tlog time
 T0_US = 1_700_000_000_000_000
 UNKNOWN_MSGID = 0xABCDE  # in no dialect
 
-_INT_RANGES = {
-    "int8_t": (-(1 << 7), (1 << 7) - 1),
-    "uint8_t": (0, (1 << 8) - 1),
-    "int16_t": (-(1 << 15), (1 << 15) - 1),
-    "uint16_t": (0, (1 << 16) - 1),
-    "int32_t": (-(1 << 31), (1 << 31) - 1),
-    "uint32_t": (0, (1 << 32) - 1),
-    "int64_t": (-(1 << 63), (1 << 63) - 1),
-    "uint64_t": (0, (1 << 64) - 1),
-}
-
-
-def _value(rng: random.Random, ftype: str):
-    if rng.random() < 0.3:  # zeros, so MAVLink 2 truncation happens
-        return 0.0 if ftype in ("float", "double") else 0
-    if ftype == "float":
-        return struct.unpack("<f", struct.pack("<f", rng.uniform(-1e4, 1e4)))[0]
-    if ftype == "double":
-        return rng.uniform(-1e9, 1e9)
-    lo, hi = _INT_RANGES[ftype]
-    return rng.randint(lo, hi)
 
 
 def random_message(rng: random.Random, cls=None):
-    """A pymavlink message of ``cls`` (random if None) with random, exactly representable fields."""
-    if cls is None:
-        cls = dialect.mavlink_map[rng.choice(sorted(dialect.mavlink_map))]
-    args = []
-    for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
-        n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
-        if ftype == "char":
-            args.append(bytes(rng.randint(33, 126) for _ in range(rng.randint(1, n or 1))))
-        elif n:
-            args.append([_value(rng, ftype) for _ in range(n)])
-        else:
-            args.append(_value(rng, ftype))
-    return cls(*args)
-
-
-def pack(msg, *, version: int = 2, sysid: int = 1, compid: int = 1, seq: int = 0,
-         key: bytes | None = None, link_id: int = 0, timestamp: int = 0) -> bytes:
-    """Serialise with pymavlink (signing when ``key`` is given)."""
-    mav = dialect.MAVLink(None, sysid, compid)
-    mav.seq = seq
-    if key is not None:
-        mav.signing.secret_key = key
-        mav.signing.link_id = link_id
-        mav.signing.timestamp = timestamp
-        mav.signing.sign_outgoing = True
-    return bytes(msg.pack(mav, force_mavlink1=(version == 1)))
+    """A pymavlink message of ``cls`` (random if None); text fields non-empty, without spaces."""
+    return _random_message(rng, cls, text_min=1, text_lo=33)
 
 
 def unknown_frame(rng: random.Random, seq: int) -> bytes:
