@@ -227,11 +227,11 @@ def _attack_truth(log_path: Path, kp, kv):
 
 
 def make_plots(out: Path, results: dict) -> list:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    from .replay.plots import pyplot, save_figure
+
+    plt = pyplot()
 
     from .config import GuardConfig
     from . import paths
@@ -272,7 +272,7 @@ def make_plots(out: Path, results: dict) -> list:
     axs[0].legend(loc="upper left", fontsize=8, ncol=3)
     axs[-1].set_xlabel("paper time [s]")
     axs[0].set_title("vehicle position against the GCS's trajectory (telemetry, NED)")
-    files.append(_save(fig, out / "position.png"))
+    files.append(save_figure(fig, out / "position.png").name)
 
     # |p - p_d|
     fig, ax = plt.subplots(figsize=(10, 4))
@@ -288,7 +288,7 @@ def make_plots(out: Path, results: dict) -> list:
     events(ax, 0)
     ax.grid(alpha=0.3, which="both")
     ax.legend()
-    files.append(_save(fig, out / "error.png"))
+    files.append(save_figure(fig, out / "error.png").name)
 
     # flag
     fig, ax = plt.subplots(figsize=(10, 3))
@@ -302,7 +302,7 @@ def make_plots(out: Path, results: dict) -> list:
     events(ax, 0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    files.append(_save(fig, out / "flag.png"))
+    files.append(save_figure(fig, out / "flag.png").name)
 
     # F_hat vs the attacker's truth
     fig, axs = plt.subplots(3, 1, figsize=(10, 7.5), sharex=True)
@@ -323,7 +323,7 @@ def make_plots(out: Path, results: dict) -> list:
     axs[0].legend(fontsize=8, ncol=3, loc="upper left")
     axs[-1].set_xlabel("paper time [s]")
     axs[0].set_title("attack estimate F_hat against the attack's effect kp d + kv d' + d''")
-    files.append(_save(fig, out / "estimate.png"))
+    files.append(save_figure(fig, out / "estimate.png").name)
 
     # u_c
     comp = runs.get("compensate")
@@ -337,14 +337,5 @@ def make_plots(out: Path, results: dict) -> list:
         events(ax, 0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        files.append(_save(fig, out / "correction.png"))
+        files.append(save_figure(fig, out / "correction.png").name)
     return files
-
-
-def _save(fig, path: Path) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
-    return path.name

@@ -13,7 +13,8 @@ from .analysis import Track, Truth, truth_at
 AXES = ("x (north)", "y (east)", "z (down)")
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -37,17 +38,18 @@ def _shade(ax, track: Track) -> None:
         k = j
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, write (110 dpi) and close ``fig``."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    _plt().close(fig)
+    pyplot().close(fig)
     return path
 
 
 def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optional[dict] = None,
                 title: str = "") -> list[Path]:
     """Write the figures for one vehicle into ``out_dir``; return their paths."""
-    plt = _plt()
+    plt = pyplot()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     pre = f"sys{track.sysid}_"
@@ -65,7 +67,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
     axs[0].legend(loc="upper right", fontsize=8)
     axs[0].set_title(f"Position and desired trajectory per axis, NED — {head}")
     axs[-1].set_xlabel("vehicle time [s]")
-    files.append(_save(fig, out / f"{pre}position.png"))
+    files.append(save_figure(fig, out / f"{pre}position.png"))
 
     fig, axs = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     _shade(axs[0], track)
@@ -84,7 +86,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
     axs[1].set_ylabel("UIO error x~_p [m]")
     axs[1].legend(loc="upper right", fontsize=8)
     axs[1].set_xlabel("vehicle time [s]")
-    files.append(_save(fig, out / f"{pre}errors.png"))
+    files.append(save_figure(fig, out / f"{pre}errors.png"))
 
     fig, axs = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     _shade(axs[0], track)
@@ -101,7 +103,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
         ax.set_ylabel(f"v {AXES[i][0]} [m/s]")
     axs[1].legend(loc="upper right", fontsize=8)
     axs[-1].set_xlabel("vehicle time [s]")
-    files.append(_save(fig, out / f"{pre}interval.png"))
+    files.append(save_figure(fig, out / f"{pre}interval.png"))
 
     fig, ax = plt.subplots(figsize=(9, 3))
     ax.step(t, track.flag, where="post", color="k")
@@ -114,7 +116,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
     ax.legend(loc="upper right", fontsize=8)
     ax.set_xlabel("vehicle time [s]")
     ax.set_title(f"Detector flag (Eq. 28, repaired) — {head}")
-    files.append(_save(fig, out / f"{pre}flag.png"))
+    files.append(save_figure(fig, out / f"{pre}flag.png"))
 
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     true = truth_at(truth, t) if truth is not None else None
@@ -127,7 +129,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
     axs[0].legend(loc="upper right", fontsize=8)
     axs[0].set_title(f"Attack estimate F_hat_a{' against the true attack' if true is not None else ''} — {head}")
     axs[-1].set_xlabel("vehicle time [s]")
-    files.append(_save(fig, out / f"{pre}attack_estimate.png"))
+    files.append(save_figure(fig, out / f"{pre}attack_estimate.png"))
 
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for i, ax in enumerate(axs):
@@ -136,7 +138,7 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
         ax.set_ylabel(f"u_c {AXES[i][0]} [m/s^2]")
     axs[0].set_title(f"Correction u_c the guard added to the setpoints — {head}")
     axs[-1].set_xlabel("vehicle time [s]")
-    files.append(_save(fig, out / f"{pre}correction.png"))
+    files.append(save_figure(fig, out / f"{pre}correction.png"))
 
     fig = plt.figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
@@ -148,5 +150,5 @@ def write_plots(track: Track, out_dir, truth: Optional[Truth] = None, eps: Optio
     ax.set_zlabel("up [m]")
     ax.legend(fontsize=8)
     ax.set_title(f"3-D trajectory — {head}")
-    files.append(_save(fig, out / f"{pre}trajectory_3d.png"))
+    files.append(save_figure(fig, out / f"{pre}trajectory_3d.png"))
     return files
