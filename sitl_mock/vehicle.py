@@ -1606,6 +1606,11 @@ def serve(vehicle: Vehicle, link, speed: float, duration: Optional[float], stop:
         if next_status is not None and now >= next_status:
             next_status = now + status_interval
             log(json.dumps({"event": "status", **vehicle.summary()}))
+    # what was delivered before the stop is still received (and logged): a sender that
+    # stopped just before us must find every datagram it sent in our setpoint log
+    for data, addr in link.recv():
+        if vehicle.receive(data):
+            link.learn(addr)
     for buf in vehicle.take_outbox():
         link.send(buf)
     return stop.reason or "stopped"
