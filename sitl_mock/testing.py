@@ -386,17 +386,20 @@ class MavClient:
     def setpoint(self, position=None, velocity=None, acceleration=None, yaw: Optional[float] = None,
                  frame: Optional[int] = None, time_boot_ms: int = 0, type_mask: Optional[int] = None) -> None:
         """SET_POSITION_TARGET_LOCAL_NED with the type_mask for the fields given."""
+        # imported here, as mavutil is: importing sitl_mock.testing loads no pymavlink
+        from .mavconst import ACC_BITS, POS_BITS, VEL_BITS, YAW_BIT, YAW_RATE_BIT
+
         m = self.mavutil.mavlink
         mask = 0
         if position is None:
-            mask |= 0x007
+            mask |= POS_BITS
         if velocity is None:
-            mask |= 0x038
+            mask |= VEL_BITS
         if acceleration is None:
-            mask |= 0x1C0
+            mask |= ACC_BITS
         if yaw is None:
-            mask |= 0x400
-        mask |= 0x800
+            mask |= YAW_BIT
+        mask |= YAW_RATE_BIT
         p = position or (0.0, 0.0, 0.0)
         v = velocity or (0.0, 0.0, 0.0)
         a = acceleration or (0.0, 0.0, 0.0)

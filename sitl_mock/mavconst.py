@@ -1,0 +1,28 @@
+"""The MAVLink constants sitl_mock names, in one place: pymavlink's values, shorter names.
+
+sitl_mock keeps its own copy because it must stay independent of mavguard: it is the other side of the wire.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask (POSITION_TARGET_TYPEMASK): a set bit marks a field absent.
+# One bit per axis, in the message's field order: (x, y, z), (vx, vy, vz), (afx, afy, afz).
+AXIS_BITS = (
+    (M.POSITION_TARGET_TYPEMASK_X_IGNORE, M.POSITION_TARGET_TYPEMASK_Y_IGNORE, M.POSITION_TARGET_TYPEMASK_Z_IGNORE),
+    (M.POSITION_TARGET_TYPEMASK_VX_IGNORE, M.POSITION_TARGET_TYPEMASK_VY_IGNORE, M.POSITION_TARGET_TYPEMASK_VZ_IGNORE),
+    (M.POSITION_TARGET_TYPEMASK_AX_IGNORE, M.POSITION_TARGET_TYPEMASK_AY_IGNORE, M.POSITION_TARGET_TYPEMASK_AZ_IGNORE),
+)
+POS_BITS, VEL_BITS, ACC_BITS = (bx | by | bz for bx, by, bz in AXIS_BITS)  # 0x007, 0x038, 0x1C0: a whole group
+FORCE_BIT = M.POSITION_TARGET_TYPEMASK_FORCE_SET  # 0x200: afx, afy, afz are a force
+YAW_BIT = M.POSITION_TARGET_TYPEMASK_YAW_IGNORE  # 0x400
+YAW_RATE_BIT = M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE  # 0x800
+
+FRAME_LOCAL_NED = M.MAV_FRAME_LOCAL_NED  # 1
+FRAME_LOCAL_OFFSET_NED = M.MAV_FRAME_LOCAL_OFFSET_NED  # 7
+FRAME_BODY_NED = M.MAV_FRAME_BODY_NED  # 8
+FRAME_BODY_OFFSET_NED = M.MAV_FRAME_BODY_OFFSET_NED  # 9
+LOCAL_FRAMES = (FRAME_LOCAL_NED, FRAME_LOCAL_OFFSET_NED, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
+
+MSG_SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED  # 84
