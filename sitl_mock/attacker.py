@@ -46,9 +46,9 @@ from typing import Callable, Optional
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from .attacks import Attack, NoAttack
-from .vehicle import FORCE_BIT, FRAME_LOCAL_NED, Decoder
+from .codec import Decoder
+from .mavconst import AXIS_BITS, FORCE_BIT, FRAME_LOCAL_NED, MSG_SETPOINT
 
-MSG_SETPOINT = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 TIME_BOOT_MS_MSGS = frozenset((
     M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     M.MAVLINK_MSG_ID_SYSTEM_TIME, M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
@@ -195,7 +195,7 @@ class Attacker:
             if g == 2 and mask & FORCE_BIT:
                 continue
             for i, name in enumerate(AXES[g]):
-                if not mask & (1 << (3 * g + i)):  # this axis is present
+                if not mask & AXIS_BITS[g][i]:  # this axis is present
                     v = getattr(m, name)
                     original[name] = v
                     setattr(m, name, v + delta[i])

@@ -154,8 +154,10 @@ def _vehicle_parser(sub) -> None:
 
 def run_vehicle(args) -> int:
     from .attacks import DisturbanceSchedule
+    from .codec import parse_signing_key
     from .dynamics import Params
-    from .vehicle import StopFlag, Vehicle, VehicleConfig, parse_signing_key, serve
+    from .serve import StopFlag, serve
+    from .vehicle import Vehicle, VehicleConfig
 
     prog = "sitl-mock vehicle"
     try:
@@ -340,7 +342,8 @@ def attack_spec(args) -> dict:
 def run_attacker(args) -> int:
     from .attacker import Attacker, serve_attacker
     from .attacks import make_attack
-    from .vehicle import StopFlag, parse_signing_key
+    from .codec import parse_signing_key
+    from .serve import StopFlag
 
     prog = "sitl-mock attacker"
     try:

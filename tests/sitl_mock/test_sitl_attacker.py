@@ -7,7 +7,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from sitl_mock.attacker import Attacker, VehicleClock, split_frames
 from sitl_mock.attacks import Bias, Hybrid, Step
-from sitl_mock.vehicle import Decoder, Vehicle, VehicleConfig
+from sitl_mock.codec import Decoder
+from sitl_mock.vehicle import Vehicle, VehicleConfig
 
 KEY = bytes(range(32))
 

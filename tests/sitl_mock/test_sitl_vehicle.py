@@ -9,7 +9,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from sitl_mock.attacks import DisturbanceSchedule, DisturbanceWindow
 from sitl_mock.dynamics import Params
-from sitl_mock.vehicle import STEP_US, Decoder, Vehicle, VehicleConfig
+from sitl_mock.codec import Decoder
+from sitl_mock.vehicle import STEP_US, Vehicle, VehicleConfig
 
 NAN = math.nan
 KEY = bytes(range(32))

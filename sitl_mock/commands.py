@@ -1,0 +1,325 @@
+"""How the vehicle answers what it receives: setpoints, commands, mode requests, parameters.
+
+A mixin of ``vehicle.Vehicle``: ``self`` is the vehicle.  ``Vehicle.receive`` decodes a
+datagram and hands each message to ``_handle``, which checks it is addressed to us and
+dispatches it here; the answers (COMMAND_ACK, PARAM_VALUE, ...) go through
+``Vehicle._send``.  What a command does to the flight (arming, modes, takeoff) is the
+vehicle's (``arm``, ``disarm``, ``request_mode``); this module reads the messages'
+fields, applies each face's rules to them, and answers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from .codec import text_field
+from .dynamics import Setpoint
+from .faces import ArduPilotFace, Px4Face
+from .mavconst import (ACC_BITS, FORCE_BIT, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED, FRAME_LOCAL_NED, LOCAL_FRAMES,
+                       POS_BITS, VEL_BITS, YAW_BIT)
+from .params import Param
+from .ramp import Ramp
+from .telemetry import STREAMABLE
+
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (disarm in flight)
+# Setpoints beyond these are refused as out of range (a quadrotor, not a rocket).
+SANE_POSITION = 1.0e5  # m
+SANE_VELOCITY = 100.0  # m/s
+SANE_ACCEL = 100.0  # m/s^2
+
+
+class Commands:
+    """The message handlers of ``Vehicle`` (a mixin: ``self`` is the vehicle)."""
+
+    def _for_us(self, ts: int, tc: Optional[int]) -> bool:
+        if ts not in (0, self.sysid):
+            return False
+        if tc is not None and tc not in (0, self.compid):
+            return False
+        return True
+
+    def _handle(self, m) -> None:
+        mid = m.get_msgId()
+        if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
+            return
+        if mid == M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            return self._on_setpoint(m)
+        if mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
+            if not self._for_us(m.target_system, m.target_component):
+                self.counters["not_for_us"] += 1
+                return
+            p = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+            return self._on_command(m, m.command, p, False)
+        if mid == M.MAVLINK_MSG_ID_COMMAND_INT:
+            if not self._for_us(m.target_system, m.target_component):
+                self.counters["not_for_us"] += 1
+                return
+            p = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
+            return self._on_command(m, m.command, p, True)
+        if mid == M.MAVLINK_MSG_ID_SET_MODE:
+            if m.target_system not in (0, self.sysid):
+                self.counters["not_for_us"] += 1
+                return
+            res = self._set_mode(m.base_mode, m.custom_mode)
+            self._ack(m, M.MAVLINK_MSG_ID_SET_MODE, res)
+            return
+        if mid == M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            if self._for_us(m.target_system, m.target_component):
+                for i in range(len(self.params)):
+                    self._send_param(self.params.by_index(i))
+            return
+        if mid == M.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
+            if not self._for_us(m.target_system, m.target_component):
+                return
+            p = self.params.by_index(m.param_index) if m.param_index >= 0 else \
+                self.params.lookup(text_field(m.param_id))
+            if p is None:
+                self.counters["params_unknown"] += 1
+            else:
+                self._send_param(p)
+            return
+        if mid == M.MAVLINK_MSG_ID_PARAM_SET:
+            if not self._for_us(m.target_system, m.target_component):
+                return
+            p = self.params.lookup(text_field(m.param_id))
+            if p is None:
+                self.counters["params_unknown"] += 1
+                return
+            try:
+                self.params.set(p.name, self.params.decode(p, m.param_value, m.param_type))
+            except ValueError:
+                pass  # answer with the value kept, as autopilots do
+            self._send_param(p)
+            return
+        if mid == M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM:
+            if isinstance(self.face, ArduPilotFace) and self._for_us(m.target_system, m.target_component):
+                rate = m.req_message_rate if m.start_stop else 0
+                for g in self.face.group_for_stream_id(m.req_stream_id):
+                    self.params.set(f"SR0_{g}", rate)
+            return
+        if mid == M.MAVLINK_MSG_ID_TIMESYNC:
+            if m.tc1 == 0:
+                self._send(self.encoder.mav.timesync_encode(self.t_us * 1000, m.ts1))
+            return
+        if mid == M.MAVLINK_MSG_ID_PING:
+            if m.target_system == 0 and m.target_component == 0:
+                self._send(self.encoder.mav.ping_encode(m.time_usec, m.seq, m.get_srcSystem(), m.get_srcComponent()))
+            return
+        self.counters["messages_ignored"] += 1
+
+    # setpoints --------------------------------------------------------------------------
+    def _on_setpoint(self, m) -> None:
+        if not self._for_us(m.target_system, m.target_component):
+            self.counters["not_for_us"] += 1
+            return
+        sp, kind, reason = self._parse_setpoint(m)
+        is_ap = isinstance(self.face, ArduPilotFace)
+        in_ext = self.face.behaviour(self.mode) == "external"
+        if is_ap and not in_ext:
+            accepted, reason = False, reason or "not in GUIDED"
+            self.counters["setpoints_ignored"] += 1
+        elif sp is None:
+            accepted = False
+            self.counters["setpoints_rejected"] += 1
+            if is_ap:
+                self._guided_stop(reason)  # ArduCopter: "input is not valid so stop"
+        else:
+            accepted = True
+            self.counters["setpoints"] += 1
+            self.external = sp
+            self.external_kind = kind
+            self.last_external_t = self.t
+            if is_ap:
+                self.ramp = None  # a new target ends a GUIDED takeoff
+        log = self.config.setpoint_log
+        if log is not None:
+            rec = {"t": round(self.t, 6), "sysid": m.get_srcSystem(), "compid": m.get_srcComponent(),
+                   "seq": m.get_seq(), "time_boot_ms": m.time_boot_ms, "frame": m.coordinate_frame,
+                   "type_mask": m.type_mask, "accepted": accepted, "mode": self.mode}
+            for name in ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw"):
+                rec[name] = getattr(m, name)
+            if reason:
+                rec["reason"] = reason
+            log(rec)
+
+    def _parse_setpoint(self, m) -> tuple[Optional[Setpoint], str, str]:
+        """SET_POSITION_TARGET_LOCAL_NED -> (Setpoint in local NED, kind, reject reason)."""
+        mask = m.type_mask
+        frame = m.coordinate_frame
+        is_ap = isinstance(self.face, ArduPilotFace)
+        if frame not in LOCAL_FRAMES:
+            return None, "", f"unsupported frame {frame}"
+
+        def group(bits):
+            b = mask & bits
+            if b == 0:
+                return True
+            if b == bits or is_ap:  # ArduPilot ignores a group if any of its bits is set
+                return False
+            return None  # PX4: per-axis masks are not modelled
+
+        pos_on, vel_on, acc_on = group(POS_BITS), group(VEL_BITS), group(ACC_BITS)
+        if None in (pos_on, vel_on, acc_on):
+            return None, "", "per-axis type_mask not supported"
+        if acc_on and mask & FORCE_BIT:
+            return None, "", "force setpoints not supported"
+        if not (pos_on or vel_on or acc_on):
+            return None, "", "no field present"
+        if is_ap and pos_on and acc_on and not vel_on:
+            return None, "", "position+acceleration without velocity"
+        pos = (m.x, m.y, m.z) if pos_on else None
+        vel = (m.vx, m.vy, m.vz) if vel_on else None
+        acc = (m.afx, m.afy, m.afz) if acc_on else None
+        for vec, limit in ((pos, SANE_POSITION), (vel, SANE_VELOCITY), (acc, SANE_ACCEL)):
+            if vec is not None and not all(math.isfinite(c) for c in vec):
+                return None, "", "non-finite value"
+            if vec is not None and max(abs(c) for c in vec) > limit:
+                return None, "", "value out of range"
+        yaw_now = self.yaw
+        body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
+        if body:
+            c, s = math.cos(yaw_now), math.sin(yaw_now)
+
+            def rot(vec):
+                return (c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2])
+
+            pos = rot(pos) if pos is not None else None
+            vel = rot(vel) if vel is not None else None
+            acc = rot(acc) if acc is not None else None
+        if pos is not None and frame != FRAME_LOCAL_NED:
+            p = self.plant.state.position
+            pos = (p[0] + pos[0], p[1] + pos[1], p[2] + pos[2])
+        yaw = None
+        if not mask & YAW_BIT and math.isfinite(m.yaw):
+            yaw = yaw_now + m.yaw if body else m.yaw
+        else:
+            yaw = self.hold_yaw if self.hold_yaw is not None else yaw_now
+        kind = ("pos" if pos is not None else "") + ("vel" if vel is not None else "") + \
+            ("acc" if acc is not None else "")
+        kind = {"pos": "pos", "posvel": "posvel", "posvelacc": "posvel", "posacc": "posvel",
+                "vel": "vel", "velacc": "vel", "acc": "acc"}[kind]
+        try:
+            return Setpoint(pos, vel, acc, yaw), kind, ""
+        except ValueError as exc:
+            return None, "", str(exc)
+
+    # commands ---------------------------------------------------------------------------
+    def _ack(self, m, command: int, result: int) -> None:
+        self._send(self.encoder.mav.command_ack_encode(command, result, 0, 0, m.get_srcSystem(),
+                                                       m.get_srcComponent()))
+
+    def _on_command(self, m, cmd: int, p: tuple, is_int: bool) -> None:
+        self.counters["commands"] += 1
+        try:
+            res = self._command(m, cmd, p)
+        except (ValueError, OverflowError):
+            res = M.MAV_RESULT_DENIED
+        if res is None:
+            res = M.MAV_RESULT_UNSUPPORTED
+        if res == M.MAV_RESULT_UNSUPPORTED:
+            self.counters["commands_unsupported"] += 1
+        self._ack(m, cmd, res)
+
+    def _command(self, m, cmd: int, p: tuple) -> Optional[int]:
+        nan = math.isnan
+        if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM:
+            if nan(p[0]):
+                return M.MAV_RESULT_DENIED
+            if p[0] >= 0.5:
+                return self.arm()
+            return self.disarm(force=(not nan(p[1]) and int(p[1]) == FORCE_MAGIC))
+        if cmd == M.MAV_CMD_DO_SET_MODE:
+            if nan(p[0]) or not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return M.MAV_RESULT_UNSUPPORTED
+            main = 0 if nan(p[1]) else int(p[1])
+            sub = 0 if nan(p[2]) else int(p[2])
+            if isinstance(self.face, Px4Face):
+                return self.request_mode(self.face.mode_from_custom(main, sub))
+            return self.request_mode(self.face.mode_from_custom(main))
+        if cmd == M.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(p[6])
+        if cmd == M.MAV_CMD_NAV_LAND:
+            return self.request_mode("land")
+        if cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.request_mode("rtl")
+        if cmd == M.MAV_CMD_NAV_LOITER_UNLIM and isinstance(self.face, Px4Face):
+            return self.request_mode("hold")
+        if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
+            if nan(p[0]) or nan(p[1]):
+                return M.MAV_RESULT_DENIED
+            mid, iv = int(p[0]), float(p[1])
+            if mid not in STREAMABLE:
+                return M.MAV_RESULT_UNSUPPORTED
+            if iv == 0:
+                self._interval_override.pop(mid, None)
+            elif iv < 0:
+                self._interval_override[mid] = 0
+            else:
+                self._interval_override[mid] = int(iv)
+            self.update_stream_rates()
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
+            if nan(p[0]):
+                return M.MAV_RESULT_DENIED
+            mid = int(p[0])
+            iv = self.stream_interval_us(mid) if mid in STREAMABLE else 0
+            self._send(self.encoder.mav.message_interval_encode(mid, iv))
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_REQUEST_MESSAGE:
+            if nan(p[0]):
+                return M.MAV_RESULT_DENIED
+            msg = self._build(int(p[0]))
+            if msg is None:
+                return M.MAV_RESULT_UNSUPPORTED
+            self._send(msg)
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._send(self._build(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+            return M.MAV_RESULT_ACCEPTED
+        if cmd == M.MAV_CMD_GET_HOME_POSITION:
+            self._send(self._build(M.MAVLINK_MSG_ID_HOME_POSITION))
+            return M.MAV_RESULT_ACCEPTED
+        return None
+
+    def _takeoff(self, alt: float) -> int:
+        if not self.armed:
+            self.statustext("Takeoff denied: disarmed", M.MAV_SEVERITY_CRITICAL)
+            return M.MAV_RESULT_DENIED if isinstance(self.face, Px4Face) else M.MAV_RESULT_FAILED
+        s = self.true_state
+        p = s.position
+        if isinstance(self.face, Px4Face):
+            # param7: AMSL altitude; NaN (or not above home): MIS_TAKEOFF_ALT above home
+            if math.isnan(alt) or alt <= self.config.home_alt:
+                z = self.home[2] - self.params.get("MIS_TAKEOFF_ALT")
+            else:
+                z = self.home[2] - (alt - self.config.home_alt)
+            self.takeoff_goal = (p[0], p[1], min(z, p[2]))
+            self._enter_mode("takeoff")
+            return M.MAV_RESULT_ACCEPTED
+        # ArduCopter: GUIDED only, param7 metres above home, only from the ground
+        if self.mode != "guided":
+            return M.MAV_RESULT_FAILED
+        if not self.on_ground:
+            return M.MAV_RESULT_FAILED
+        if math.isnan(alt) or alt <= 0:
+            alt = self.params.get("PILOT_TKOFF_ALT") / 100.0 or 2.5
+        goal = (p[0], p[1], self.home[2] - alt)
+        self.ramp = Ramp(p, goal, self.face.takeoff_speed(), self.t)
+        self.hold_yaw = s.attitude[2]
+        return M.MAV_RESULT_ACCEPTED
+
+    def _set_mode(self, base_mode: int, custom_mode: int) -> int:
+        if not base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return M.MAV_RESULT_UNSUPPORTED
+        if isinstance(self.face, Px4Face):
+            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+            return self.request_mode(self.face.mode_from_custom(main, sub))
+        return self.request_mode(self.face.mode_from_custom(custom_mode))
+
+    # parameters -------------------------------------------------------------------------
+    def _send_param(self, p: Param) -> None:
+        self._send(self.encoder.mav.param_value_encode(p.name.encode(), self.params.encode(p), p.type,
+                                                       len(self.params), self.params.index(p.name)))
