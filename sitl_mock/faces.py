@@ -40,6 +40,39 @@ class Face(ABC):
     def behaviour(self, mode: str) -> str:
         return self.MODES[mode][1]
 
+    # the position controller's gains ----------------------------------------------------
+    # Both autopilots cascade it, vel_sp = P_pos (p_sp - p) + v_ff, acc = P_vel (vel_sp - v) + a_ff;
+    # their names for (P_pos xy, P_vel xy, P_pos z, P_vel z):
+    GAIN_PARAMS: tuple[str, str, str, str]
+
+    def add_gain_params(self, t: ParamTable, prm: Params) -> None:
+        """The gains as the autopilot's parameters; setting one changes the controller at once."""
+        v = self.v
+        pos_xy, vel_xy, pos_z, vel_z = self.GAIN_PARAMS
+        # Eq. 5 as the cascade: P_pos = kp / kv, P_vel = kv
+        t.add(pos_xy, prm.kp[0] / prm.kv[0], REAL32, lambda _: v.update_gains())
+        t.add(vel_xy, prm.kv[0], REAL32, lambda _: v.update_gains())
+        t.add(pos_z, prm.kp[2] / prm.kv[2], REAL32, lambda _: v.update_gains())
+        t.add(vel_z, prm.kv[2], REAL32, lambda _: v.update_gains())
+
+    def gains(self, t: ParamTable) -> tuple[Vec3, Vec3]:
+        """(kp, kv) of Eq. 5 from the parameters (x and y share the xy gains)."""
+        pos_xy, vel_xy, pos_z, vel_z = self.GAIN_PARAMS
+        kv_xy, kv_z = t.get(vel_xy), t.get(vel_z)
+        # Eq. 5 from the cascade: kp = P_pos x P_vel, kv = P_vel
+        kp_xy, kp_z = t.get(pos_xy) * kv_xy, t.get(pos_z) * kv_z
+        return (kp_xy, kp_xy, kp_z), (kv_xy, kv_xy, kv_z)
+
+    # AUTOPILOT_VERSION ------------------------------------------------------------------
+    extra_capabilities = 0  # what this autopilot adds to the capabilities both declare
+
+    def capabilities(self) -> int:
+        return (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | self.extra_capabilities)
+
 
 class Px4Face(Face):
     """PX4 v1.14-like: custom_mode = main << 16 | sub << 24, OFFBOARD, COM_OF_LOSS_T."""
@@ -97,12 +130,10 @@ class Px4Face(Face):
             return M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         return 0
 
+    GAIN_PARAMS = ("MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_Z_P", "MPC_Z_VEL_P_ACC")
+
     def setup_params(self, t: ParamTable, prm: Params, sysid: int, compid: int) -> None:
-        v = self.v
-        t.add("MPC_XY_P", prm.kp[0] / prm.kv[0], REAL32, lambda _: v.update_gains())
-        t.add("MPC_XY_VEL_P_ACC", prm.kv[0], REAL32, lambda _: v.update_gains())
-        t.add("MPC_Z_P", prm.kp[2] / prm.kv[2], REAL32, lambda _: v.update_gains())
-        t.add("MPC_Z_VEL_P_ACC", prm.kv[2], REAL32, lambda _: v.update_gains())
+        self.add_gain_params(t, prm)
         t.add("MPC_TKO_SPEED", 1.5)
         t.add("MPC_LAND_SPEED", 0.7)
         t.add("MPC_XY_VEL_MAX", 12.0)
@@ -123,11 +154,6 @@ class Px4Face(Face):
         t.add("CAL_GYRO0_ID", 1310988, INT32)
         t.add("CAL_MAG0_ID", 197388, INT32)
 
-    def gains(self, t: ParamTable) -> tuple[Vec3, Vec3]:
-        kv_xy, kv_z = t.get("MPC_XY_VEL_P_ACC"), t.get("MPC_Z_VEL_P_ACC")
-        kp_xy, kp_z = t.get("MPC_XY_P") * kv_xy, t.get("MPC_Z_P") * kv_z
-        return (kp_xy, kp_xy, kp_z), (kv_xy, kv_xy, kv_z)
-
     def takeoff_speed(self) -> float:
         return self.v.params.get("MPC_TKO_SPEED")
 
@@ -137,13 +163,7 @@ class Px4Face(Face):
     def flight_sw_version(self) -> int:
         return (1 << 24) | (14 << 16) | (0 << 8) | 255  # v1.14.0, official release
 
-    def capabilities(self) -> int:
-        return (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+    extra_capabilities = M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
 
 
 class ArduPilotFace(Face):
@@ -204,12 +224,11 @@ class ArduPilotFace(Face):
             flags |= M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         return flags
 
+    GAIN_PARAMS = ("PSC_POSXY_P", "PSC_VELXY_P", "PSC_POSZ_P", "PSC_VELZ_P")
+
     def setup_params(self, t: ParamTable, prm: Params, sysid: int, compid: int) -> None:
         v = self.v
-        t.add("PSC_POSXY_P", prm.kp[0] / prm.kv[0], REAL32, lambda _: v.update_gains())
-        t.add("PSC_VELXY_P", prm.kv[0], REAL32, lambda _: v.update_gains())
-        t.add("PSC_POSZ_P", prm.kp[2] / prm.kv[2], REAL32, lambda _: v.update_gains())
-        t.add("PSC_VELZ_P", prm.kv[2], REAL32, lambda _: v.update_gains())
+        self.add_gain_params(t, prm)
         t.add("GUID_TIMEOUT", 3.0)
         t.add("WPNAV_SPEED_UP", 250.0)
         t.add("WPNAV_SPEED_DN", 150.0)
@@ -231,11 +250,6 @@ class ArduPilotFace(Face):
             for g in self.GROUPS:
                 t.add(f"SR{port}_{g}", self.GROUP_DEFAULTS[g], INT16,
                       (lambda _, p=port: v.update_stream_rates()) if port == 0 else None)
-
-    def gains(self, t: ParamTable) -> tuple[Vec3, Vec3]:
-        kv_xy, kv_z = t.get("PSC_VELXY_P"), t.get("PSC_VELZ_P")
-        kp_xy, kp_z = t.get("PSC_POSXY_P") * kv_xy, t.get("PSC_POSZ_P") * kv_z
-        return (kp_xy, kp_xy, kp_z), (kv_xy, kv_xy, kv_z)
 
     def group_rates(self, t: ParamTable) -> dict[int, float]:
         """Message id -> Hz from the SR0_* parameters (the link is SERIAL0)."""
@@ -260,14 +274,7 @@ class ArduPilotFace(Face):
     def flight_sw_version(self) -> int:
         return (4 << 24) | (5 << 16) | (0 << 8) | 255  # 4.5.0, official
 
-    def capabilities(self) -> int:
-        return (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
-                | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+    extra_capabilities = M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
 
 
 FACES = {"px4": Px4Face, "ardupilot": ArduPilotFace}
