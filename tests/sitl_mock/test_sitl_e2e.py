@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from sitl_mock.attacks import make_attack
 from sitl_mock.codec import Decoder
 from sitl_mock.scenario import load_scenario
-from sitl_mock.testing import MavClient, sitl_attacker, sitl_vehicle, wait_until  # noqa: F401 (fixtures)
+from sitl_mock.testing import MavClient, wait_until
 
 pytestmark = pytest.mark.slow
 

@@ -16,8 +16,6 @@ import time
 
 import pytest
 
-from sitl_mock.testing import sitl_vehicle  # noqa: F401 (fixture)
-
 pytestmark = pytest.mark.slow
 
 ALT = 2.5  # PX4's MIS_TAKEOFF_ALT; the square is flown at the takeoff altitude
