@@ -18,7 +18,7 @@ from mavguard.protocol import (
     statustext_messages,
 )
 
-from .test_support import KEY, pack, parse_one, random_message, receiver
+from .support import KEY, pack, parse_one, random_message, receiver
 
 
 @pytest.mark.parametrize("version", [1, 2])

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
 import random
+from collections import Counter
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as dialect
@@ -23,7 +25,10 @@ from mavguard.protocol import (
     truncate_payload,
 )
 
-from .test_support import KEY, fabricate_v2, marker_free_garbage, pack, parse_one, random_message
+from .support import KEY, fabricate_v2, marker_free_garbage, pack, parse_one, random_message
+
+# the module (the package's ``frames`` is the function of that name)
+frames_module = importlib.import_module("mavguard.protocol.frames")
 
 
 def _random_frame(rng: random.Random) -> bytes:
@@ -212,12 +217,40 @@ def test_custom_crc_table():
     assert type(items[0]) is Garbage and items[0].reason is GarbageReason.BAD_CRC
 
 
-def test_adversarial_markers_cost_linear_time():
-    """64 KiB of markers and unknown-msgid headers must not go quadratic."""
+def test_adversarial_markers_cost_linear_time(monkeypatch):
+    """64 KiB of markers and unknown-msgid headers, with verified frames inside, must not
+    go quadratic.
+
+    Counted, not timed (a wall-clock bound is flaky on a loaded machine; bench/protocol.py
+    prints the time): the work of ``split`` is its examinations of candidates (``_probe``,
+    each bounded by one frame's length), and each position is examined at most twice,
+    once by the split itself and once by the look for a verified frame inside an
+    unknown one (``_Verified``).  A look that went over a window again would exceed that
+    at once.
+    """
+    calls = []
+    real = frames_module._probe
+    monkeypatch.setattr(frames_module, "_probe", lambda data, pos, n, table: calls.append(pos) or
+                        real(data, pos, n, table))
+    verified = pack(dialect.MAVLink_heartbeat_message(0, 2, 3, 4, 5, 3))
     rng = random.Random(3)
-    data = bytes(rng.choice((0xFD, 0xFD, 0x30, 0x00, 0x60, 0xEA)) for _ in range(65000))
-    items = split(data)
-    _assert_covers(items, data)
+    probes = {}
+    for n in (8000, 64000):
+        data = bytearray()
+        while len(data) < n:
+            if rng.random() < 0.01:
+                data += verified
+            else:
+                data.append(rng.choice((0xFD, 0xFD, 0x30, 0x00, 0x60, 0xEA)))
+        data = bytes(data)
+        calls.clear()
+        items = split(data)
+        _assert_covers(items, data)
+        assert any(getattr(i, "reason", None) is GarbageReason.OVERLAP for i in items)  # the look is made
+        assert len(calls) > n // 4  # a third of the input is start markers
+        assert max(Counter(calls).values()) <= 2
+        probes[n] = len(calls)
+    assert probes[64000] / probes[8000] < 8 * 1.25
 
 
 def test_join_substitutes_by_identity():

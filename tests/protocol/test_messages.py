@@ -20,7 +20,7 @@ from mavguard.protocol import (
     parse_frame,
 )
 
-from .test_support import fabricate_v2, pack, parse_one, random_message
+from .support import fabricate_v2, pack, parse_one, random_message
 
 GUARD_IDS = [0, 2, 22, 30, 32, 77, 84, 85, 253]
 

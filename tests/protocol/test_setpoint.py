@@ -24,7 +24,7 @@ from mavguard.protocol import (
 )
 from mavguard.protocol.messages import SetPositionTargetLocalNed
 
-from .test_support import KEY, OTHER_KEY, f32, pack, parse_one
+from .support import KEY, OTHER_KEY, f32, pack, parse_one
 
 FIELDS = dialect.MAVLink_set_position_target_local_ned_message.fieldnames
 

@@ -20,7 +20,7 @@ from mavguard.protocol import (
 )
 from mavguard.protocol.signing import MAVLINK_EPOCH_UNIX, TICKS_PER_SECOND
 
-from .test_support import KEY, OTHER_KEY, pack, random_message, receiver
+from .support import KEY, OTHER_KEY, pack, random_message, receiver
 
 NOW = 3_000_000_000_000  # ~ 2024 in 10 us ticks since 2015
 

@@ -29,7 +29,7 @@ from mavguard.recording import (
     iter_mcap_records,
 )
 
-from .test_rec_support import UNKNOWN_MSGID, pack, random_message, traffic
+from .support import UNKNOWN_MSGID, pack, random_message, traffic
 
 T0_NS = 1_700_000_000_000_000_000
 DIRECTIONS = [d.value for d in Direction]
@@ -317,7 +317,7 @@ def _cut_points(size: int, rng: random.Random):
 
 def test_truncated_files_yield_a_prefix_and_say_where(tmp_path):
     path = tmp_path / "a.mcap"
-    frames, _ = _flight(path, 10, 1500, chunk_size=4096)
+    frames, _ = _flight(path, 10, 600, chunk_size=4096)  # 20 chunks; each cut re-reads its prefix
     data = path.read_bytes()
     raws = [raw for _, _, raw, _ in frames]
     rng = random.Random(10)

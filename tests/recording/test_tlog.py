@@ -21,7 +21,7 @@ from mavguard.recording import (
     iter_tlog,
 )
 
-from .test_rec_support import T0_US, pack, random_message, traffic
+from .support import T0_US, pack, random_message, traffic
 
 
 @pytest.fixture

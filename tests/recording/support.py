@@ -1,4 +1,4 @@
-"""Shared helpers for the recording tests: seeded pymavlink traffic, and checks of the helpers.
+"""Shared helpers for the recording tests: seeded pymavlink traffic (checked by test_support.py).
 
 Frames are made by pymavlink's own encoder (the reference): many message types,
 MAVLink 1 and 2, signed MAVLink 2, and a few frames of a msgid no dialect knows.
@@ -11,11 +11,10 @@ import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-from mavguard.protocol import frames
 from mavguard.protocol.crc import frame_crc
 
-from ..protocol.test_support import KEY, pack
-from ..protocol.test_support import random_message as _random_message
+from ..protocol.support import KEY, pack
+from ..protocol.support import random_message as _random_message
 
 #: 2023-11-14 22:13:20 UTC, in microseconds: a plausible tlog time
 T0_US = 1_700_000_000_000_000
@@ -63,15 +62,3 @@ def traffic(rng: random.Random, n: int, *, unknown: bool = True):
             msg = random_message(rng)
             out.append(("v2", msg, pack(msg, seq=i & 0xFF, sysid=rng.choice((1, 255)), compid=1)))
     return out
-
-
-def test_traffic_covers_versions_signing_and_many_types():
-    items = traffic(random.Random(1), 600)
-    kinds = {k for k, _, _ in items}
-    assert kinds == {"v1", "v2", "signed", "unknown"}
-    assert len({m.get_msgId() for _, m, _ in items if m is not None}) > 100
-    for kind, _, raw in items:
-        (frame,) = frames(raw)  # each item is exactly one frame for the protocol layer
-        assert frame.raw == raw
-        assert frame.version == (1 if kind == "v1" else 2)
-        assert frame.signed == (kind == "signed")
