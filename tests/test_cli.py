@@ -9,11 +9,19 @@ import pytest
 
 from mavguard.cli import main
 from mavguard.estimation.gains import load_gains
+from sitl_mock.scenario import find_scenario
 
 
 def test_sim_json_document(tmp_path, capsys):
+    """The document of a short paper-bias run (the attack, not the AUD from 15 s: the
+    paper's figures are tests/test_sim.py's), its three arms in this process."""
     out = tmp_path / "r.json"
-    assert main(["sim", "--scenario", "paper-bias", "--plant", "point-mass", "--json", str(out)]) == 0
+    scenario = tmp_path / "paper-bias.toml"
+    text = find_scenario("paper-bias").read_text()
+    assert "duration = 30.0" in text
+    scenario.write_text(text.replace("duration = 30.0", "duration = 10.0"))
+    # --jobs 1: a pool would start processes (tests/conftest.py)
+    assert main(["sim", "--scenario", str(scenario), "--plant", "point-mass", "--jobs", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert {"flags", "metrics", "detection", "scenario"} <= set(doc)
     assert set(doc["metrics"]) == {"none", "compensation", "ismsc"}
@@ -54,6 +62,7 @@ def test_bad_config_keys_and_files_are_named(tmp_path, capsys):
     assert "duration must be positive" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a subprocess, as a user runs it
 def test_design_writes_gains_that_reload(tmp_path):
     out = tmp_path / "g.json"
     r = subprocess.run([sys.executable, "-m", "mavguard.cli", "design", "--out", str(out)],

@@ -13,10 +13,14 @@ import time
 import pytest
 from mcap.reader import make_reader
 
+from mavguard.protocol import Frame, decode, split
 from mavguard.recording import iter_tlog
 from mavguard.testing import guard_argv
+from sitl_mock.testing import wait_until
 
 from .helpers import attitude, heartbeat, lpn, setpoint
+
+pytestmark = pytest.mark.slow  # every test runs the program, most over sockets
 
 MAIN = [sys.executable, "-c", "import sys; from mavguard.cli import main; sys.exit(main(sys.argv[1:]))"]
 
@@ -33,7 +37,8 @@ def run(*args, timeout=30):
     (["--gcs", "udpin:10.255.255.1:0", "--vehicle", "udpout:127.0.0.1:1"], "not an address of this machine"),
     (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--config", "/nonexistent.toml"],
      "does not exist"),
-    (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--gains", "/nonexistent.json"], ""),
+    (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--gains", "/nonexistent.json"],
+     "gains file '/nonexistent.json' does not exist"),
     (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--signing-key", "abc"], "64 hex"),
     (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--record", "/no/such/dir/x.mcap"],
      "does not exist"),
@@ -78,6 +83,17 @@ def _start(tmp_path, *extra):
     return p, ready, veh
 
 
+def _frames(sock, into: list) -> list:
+    """``into`` with the frames of every datagram that has reached ``sock`` since the last call."""
+    sock.setblocking(False)
+    while True:
+        try:
+            data = sock.recv(65535)
+        except BlockingIOError:
+            return into
+        into.extend(f for f in split(data) if type(f) is Frame)
+
+
 @pytest.mark.parametrize("sig, pipeline", [(signal.SIGINT, "inline"), (signal.SIGTERM, "thread")])
 def test_signal_stops_cleanly_with_valid_recordings(tmp_path, sig, pipeline):
     p, ready, veh = _start(tmp_path, "--pipeline", pipeline)
@@ -98,8 +114,13 @@ def test_signal_stops_cleanly_with_valid_recordings(tmp_path, sig, pipeline):
             veh.sendto(lpn(t), guard_addr)
             gcs.sendto(setpoint(t=t, seq=k & 0xFF), to_guard)
             sent += 1
-            time.sleep(0.002)
-        time.sleep(0.3)
+            time.sleep(0.002)  # the pace of the traffic (10x real time), not a wait
+        # the signal lands once the guard has forwarded all of it, both ways
+        want = {int((1.0 + 0.02 * k) * 1000) for k in range(100)}
+        at_vehicle, at_gcs = [], []
+        wait_until(lambda: want <= {decode(f).time_boot_ms for f in _frames(veh, at_vehicle) if f.msgid == 84}
+                   and len([f for f in _frames(gcs, at_gcs) if f.sysid == 1 and f.msgid in (0, 30, 32)]) == 201,
+                   15, "the guard to forward every setpoint and every telemetry frame")
         os.kill(p.pid, sig)
         out, err = p.communicate(timeout=15)
     finally:

@@ -122,6 +122,7 @@ def _check_prefix(got: list, at_least: int) -> None:
     assert got == [expected_frame(i) for i in range(len(got))]
 
 
+@pytest.mark.slow  # kills a recording subprocess
 @pytest.mark.parametrize("after", [2000, 7000])
 @pytest.mark.parametrize("fmt", ["tlog", "mcap"])
 def test_sigterm_with_close_in_the_handler_leaves_a_complete_file(tmp_path, fmt, after):
@@ -131,6 +132,7 @@ def test_sigterm_with_close_in_the_handler_leaves_a_complete_file(tmp_path, fmt,
     _check_prefix(got, reported)
 
 
+@pytest.mark.slow  # kills a recording subprocess
 def test_sigkill_tlog_is_readable_up_to_the_last_flushed_record(tmp_path):
     path, reported = run_and_kill(tmp_path, "tlog", signal.SIGKILL)
     got, error = _tlog_frames(path)
@@ -142,6 +144,7 @@ def test_sigkill_tlog_is_readable_up_to_the_last_flushed_record(tmp_path):
         assert os.path.getsize(path) - error.offset < 8 + 280  # only the last record
 
 
+@pytest.mark.slow  # kills a recording subprocess
 def test_sigkill_mcap_is_readable_up_to_its_last_complete_chunk(tmp_path):
     path, reported = run_and_kill(tmp_path, "mcap", signal.SIGKILL)
     got, error = _mcap_frames(path)

@@ -86,7 +86,7 @@ def test_random_bytes_give_one_error_line(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv,msg", [(["replay", "missing.tlog"], "no such file"),
-                                      (["replay", "--truth", "nope.jsonl", "X"], "")])
+                                      (["replay", "--truth", "nope.jsonl", "X"], "cannot read nope.jsonl")])
 def test_user_mistakes(argv, msg, tmp_path, capsys, logs):
     if argv[-1] == "X":
         argv = argv[:-1] + [str(logs["clean"])]
@@ -95,6 +95,7 @@ def test_user_mistakes(argv, msg, tmp_path, capsys, logs):
     assert msg in err
 
 
+@pytest.mark.slow  # a subprocess whose stderr is a real pipe
 def test_no_progress_bar_on_a_pipe(logs):
     r = subprocess.run([sys.executable, "-m", "mavguard.cli", "replay", str(logs["clean"])],
                        capture_output=True, text=True, timeout=120)

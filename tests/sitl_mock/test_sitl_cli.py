@@ -27,7 +27,7 @@ def subparsers():
 @pytest.mark.parametrize("program", ["vehicle", "attacker"])
 def test_help_explains_every_option(program):
     p = subparsers()[program]
-    text = run(program, "--help").stdout
+    text = p.format_help()  # what `sitl-mock PROGRAM --help` prints, without starting it
     for action in p._actions:
         if action.help == argparse.SUPPRESS:
             continue
@@ -37,6 +37,7 @@ def test_help_explains_every_option(program):
     assert "NED" in text
 
 
+@pytest.mark.slow  # runs the program
 @pytest.mark.parametrize("args, fragment", [
     (["vehicle", "--link", "tcp:127.0.0.1:5760"], "scheme must be one of udpin, udpout"),
     (["vehicle", "--link", "udpin:127.0.0.1:notaport"], "not a number"),
@@ -61,6 +62,7 @@ def test_user_mistakes_give_one_line_and_status_2(args, fragment):
     assert "Traceback" not in r.stderr and r.stdout == ""
 
 
+@pytest.mark.slow  # runs the program on a socket
 def test_port_in_use_is_a_user_error():
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -74,6 +76,7 @@ def test_port_in_use_is_a_user_error():
         s.close()
 
 
+@pytest.mark.slow  # runs the program on a socket
 def test_duration_is_vehicle_time_and_ready_then_stopped_lines():
     r = run("vehicle", "--link", "udpin:127.0.0.1:0", "--speed", "20", "--duration", "2")
     assert r.returncode == 0, r.stderr
@@ -92,6 +95,7 @@ def test_parse_link_forms():
             parse_link(bad)
 
 
+@pytest.mark.slow  # two UDP sockets
 def test_ephemeral_udpin_reports_its_port_and_answers_peers():
     a = open_link("udpin:127.0.0.1:0")
     b = open_link(f"udpout:127.0.0.1:{a.local_address[1]}")
@@ -112,6 +116,7 @@ def test_ephemeral_udpin_reports_its_port_and_answers_peers():
         b.close()
 
 
+@pytest.mark.slow  # runs the program on a socket
 def test_scenario_airborne_start_is_pd0_in_ned_and_aud_noise_come_from_it():
     r = run("vehicle", "--link", "udpin:127.0.0.1:0", "--scenario", "paper-bias", "--airborne",
             "--speed", "20", "--duration", "1")
