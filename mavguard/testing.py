@@ -33,9 +33,12 @@ MAVProxy as a forwarder in the path (installed apart: ``MAVPROXY_RECIPE``)::
         ...                                    # a GCS listening on gcs_port flies through it
     # stopped (process group, SIGTERM then SIGKILL): its tlog is complete
 
-Pytest fixtures (import them into a test module or a conftest.py)::
+Pytest fixtures: once mavguard is installed, its pytest plugin (``mavguard.pytest_plugin``,
+the ``pytest11`` entry point ``mavguard``) gives every test these and sitl_mock's
+``sitl_vehicle`` and ``sitl_attacker``: a test only names them (importing them from
+here works too)::
 
-    from mavguard.testing import mavguard_stack, mavguard_proxy
+    from mavguard.testing import fly_scenario
 
     def test_guard(mavguard_stack, tmp_path):
         stack = mavguard_stack(scenario="paper-bias", speed=5, mode="compensate", work_dir=tmp_path)

@@ -17,9 +17,8 @@ MAVProxy, the attacker's --downstream), ``veh.mavsdk_url`` is
 ``udpout://127.0.0.1:PORT`` (MAVSDK).  ``stop()`` returns the process's final
 ``stopped`` line (its counters) as a dict.
 
-Pytest fixtures (import them into a test module or a conftest.py)::
-
-    from sitl_mock.testing import sitl_vehicle, sitl_attacker
+Pytest fixtures: the installed package's pytest plugin (``mavguard.pytest_plugin``)
+provides them, so a test only names them (importing them from here works too)::
 
     def test_x(sitl_vehicle, sitl_attacker):
         veh = sitl_vehicle("ardupilot", speed=5, airborne=True)
