@@ -19,11 +19,17 @@ Ctrl-C stops every process it started.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import signal
 import time
 from pathlib import Path
+
+import numpy as np
+
+from . import paths
+from .options import UserError
 
 __all__ = ["add_parser", "run_demo"]
 
@@ -32,8 +38,6 @@ FLAG_NAMES = {0: "safe", 1: "under attack", 2: "under AUD", 3: "under AUD and at
 
 
 def add_parser(sub):
-    import argparse
-
     p = sub.add_parser(
         "demo", help="fly the paper's circle through attacker and guard, monitoring then compensating",
         description="Start the mock vehicle (PX4 face), the attacker (the paper's bias attack from 5 s, "
@@ -51,8 +55,6 @@ def add_parser(sub):
 
 
 def _cli(args) -> int:
-    from mavguard.cli import UserError
-
     if not (args.speed > 0 and math.isfinite(args.speed)) or args.speed > 20:
         raise UserError("--speed must be in (0, 20]")
     out = Path(args.out)
@@ -73,6 +75,7 @@ def _say(text: str = "") -> None:
 
 
 def run_demo(out: Path, speed: float = 5.0, plots: bool = True) -> int:
+    # the process harness loads pytest (its fixtures) and the mock vehicle's: slow to import
     from .testing import fly_scenario, start_stack
 
     t_start = time.monotonic()
@@ -184,9 +187,7 @@ def _summary(results: dict, speed: float, wall: float, files: list) -> dict:
 # --------------------------------------------------------------------------------------
 
 def _series(mcap: Path) -> dict:
-    import numpy as np
-
-    from .recording import iter_mcap_records
+    from .recording import iter_mcap_records  # mcap: only the plots read the recordings back
 
     s = {k: [] for k in ("state", "flag", "estimate", "residuals")}
     topics = {f"/guard/{k}": k for k in s}
@@ -209,8 +210,6 @@ def _series(mcap: Path) -> dict:
 
 def _attack_truth(log_path: Path, kp, kv):
     """F_a = kp delta + kv delta' + delta'' (the GCS sends p, v and a) from the attacker's log."""
-    import numpy as np
-
     t, F = [], []
     try:
         with open(log_path) as f:
@@ -227,15 +226,11 @@ def _attack_truth(log_path: Path, kp, kv):
 
 
 def make_plots(out: Path, results: dict) -> list:
-    import numpy as np
-
+    # matplotlib, and the configuration's dataclasses: only for the figures, after the flights
+    from .config import GuardConfig
     from .replay.plots import pyplot, save_figure
 
     plt = pyplot()
-
-    from .config import GuardConfig
-    from . import paths
-
     cfg = GuardConfig.load(str(paths.shipped(paths.DEFAULT_GUARD)) if paths.shipped(paths.DEFAULT_GUARD) else None)
     kp, kv = np.array(cfg.vehicle.kp), np.array(cfg.vehicle.kv)
     runs = {}

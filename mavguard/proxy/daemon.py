@@ -17,6 +17,14 @@ import sys
 import time
 from typing import Optional
 
+from mavguard.estimation.engine import Engine
+from mavguard.options import UserError, guard_config, guard_gains
+
+from .detect import DetectStage
+from .guard import Guard, GuardOptions
+from .links import LinkError, open_link
+from .loop import Forwarder, StopFlag
+
 __all__ = ["add_parser", "run", "build", "PROGRAM"]
 
 PROGRAM = "mavguard-proxy"
@@ -88,8 +96,6 @@ def _cli_entry(args) -> int:
 
 
 def _signing_key(text: Optional[str]) -> Optional[bytes]:
-    from mavguard.cli import UserError
-
     if text is None:
         return None
     try:
@@ -103,16 +109,12 @@ def _signing_key(text: Optional[str]) -> Optional[bytes]:
 
 def build(args, log=None):
     """(forwarder, guard, record stage, info) from parsed arguments; ``UserError`` for mistakes."""
-    from mavguard.cli import UserError, _gains, _guard_config
+    # what only the proxy runs (its configuration's dataclasses, the stages): imported here,
+    # so that the other commands, which all build this parser, do not compile it
     from mavguard.config import ConfigError
-    from mavguard.estimation.engine import Engine
 
     from .alert import AlertStage
     from .compensate import CompensateStage
-    from .detect import DetectStage
-    from .guard import Guard, GuardOptions
-    from .links import LinkError, open_link
-    from .loop import Forwarder
     from .record import RecordStage
     from .status import StatusStage
     from .telemetry import TelemetryStage
@@ -122,7 +124,7 @@ def build(args, log=None):
             raise UserError(f"--{name} must be 1..255")
     if args.max_behind is not None and not args.max_behind > 0:
         raise UserError("--max-behind must be positive")
-    cfg = _guard_config(args.config)
+    cfg = guard_config(args.config)
     try:
         if args.delivery is not None:
             cfg = cfg.updated("compensation", delivery=args.delivery)
@@ -136,7 +138,7 @@ def build(args, log=None):
             cfg = cfg.updated("telemetry", rate=float(args.rate))
     except ConfigError as exc:
         raise UserError(str(exc)) from None
-    gains = _gains(args.gains)
+    gains = guard_gains(args.gains)
     key = _signing_key(args.signing_key)
     comp_mode = cfg.compensation.mode
     try:
@@ -205,10 +207,6 @@ def _emit(doc: dict) -> None:
 
 
 def run(args) -> int:
-    from mavguard.cli import UserError
-
-    from .loop import StopFlag
-
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be positive")
     t0 = time.monotonic()

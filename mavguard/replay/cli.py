@@ -7,6 +7,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from ..estimation.detector import Detector
+from ..options import UserError, guard_config, guard_gains, write_json
+from .analysis import TruthError, read_attacker_log, truth_at
+from .run import replay
+from .source import ReplayError, _mcap_metadata, detect_format
+
 EXIT_BROKEN = 1
 
 
@@ -59,12 +67,10 @@ class _Progress:
 
 
 def run_cli(args) -> int:
-    from ..cli import UserError, _gains, _guard_config, _write_json
+    # what only a replay runs (its configuration's dataclasses, the report): imported here,
+    # so that the other commands, which all build this parser, do not compile it
     from ..config import ConfigError, GuardConfig
-    from .analysis import TruthError, read_attacker_log
     from .report import print_report, vehicle_tables
-    from .run import replay
-    from .source import ReplayError, detect_format
 
     path = args.file
     try:
@@ -74,8 +80,6 @@ def run_cli(args) -> int:
     note = ""
     cfg = None
     if args.config is None and fmt == "mcap":
-        from .source import _mcap_metadata
-
         meta = _mcap_metadata(path).get("mavguard", {})
         if meta.get("config_toml"):
             try:
@@ -84,8 +88,8 @@ def run_cli(args) -> int:
             except (ConfigError, ValueError):
                 note = "The recording's configuration could not be read; the default was used."
     if cfg is None:
-        cfg = _guard_config(args.config)
-    gains = _gains(args.gains)
+        cfg = guard_config(args.config)
+    gains = guard_gains(args.gains)
     modes = {"monitor": "none", "compensate": cfg.compensation.mode}
     try:
         configs = {m: cfg.engine_config(gains, compensation=c) for m, c in modes.items()}
@@ -109,20 +113,18 @@ def run_cli(args) -> int:
     print(f"\nreplayed in {rep.wall_s:.2f} s wall"
           + (f" ({_span(rep) / rep.wall_s:.0f}x real time)" if _span(rep) else ""))
     if args.plots:
-        from .plots import write_plots
+        from .plots import write_plots  # matplotlib: slow to import, only for the figures
 
         det = None
         files = []
         for sysid, vr in rep.vehicles.items():
             if vr.track is None or vr.track.n < 2:
                 continue
-            from ..estimation.detector import Detector
-
             det = Detector(cfg.detector, cfg.telemetry.sigma_p, cfg.telemetry.rate)
             files += write_plots(vr.track, args.plots, truth, det.thresholds, Path(path).name)
         print(f"wrote {len(files)} figures to {args.plots}" if files else "no figures: nothing was analysed")
     if args.json:
-        _write_json(args.json, _doc(rep, tables, truth, note))
+        write_json(args.json, _doc(rep, tables, truth, note))
     if rep.info.error is not None:
         print(f"mavguard: error: {path}: stopped at byte offset {rep.info.error_offset}: {rep.info.error}",
               file=sys.stderr)
@@ -140,10 +142,6 @@ def _span(rep) -> float:
 
 
 def _truth_summary(rep, truth) -> None:
-    import numpy as np
-
-    from .analysis import truth_at
-
     for sysid, vr in rep.vehicles.items():
         tr = vr.track
         if tr is None:
