@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as _m
 
 from mavguard.protocol import (
@@ -43,6 +44,7 @@ from mavguard.protocol import (
 )
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.signing import Signer
+from mavguard.proxy.links import open_link
 
 __all__ = ["LeadIn", "ScriptedGcs", "FlightLog", "GcsError", "tracking_metrics",
            "MASK_PVA"]
@@ -121,8 +123,6 @@ def tracking_metrics(samples, p_d: Callable, onset: float, end: float, marks=())
 
     ``marks``: more times (e.g. the AUD onset) at which to split the interval into phases.
     """
-    import numpy as np
-
     sel = [(t, p) for t, p, *_ in samples if onset <= t <= end]
     if not sel:
         return {"mae_p": None, "std_p": None, "n": 0, "phases": []}
@@ -172,8 +172,6 @@ class ScriptedGcs:
     def __init__(self, url: str, *, sysid: int = 255, compid: int = 190, target_system: int = 1,
                  target_component: int = 1, rate: float = 50.0, speed_hint: float = 1.0,
                  signing_key: Optional[bytes] = None):
-        from mavguard.proxy.links import open_link
-
         self.link = open_link(url)
         self.sysid, self.compid = sysid, compid
         self.target_system, self.target_component = target_system, target_component

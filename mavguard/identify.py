@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from sitl_mock.dynamics import Setpoint, make_plant
+
 
 @dataclass
 class LagFit:
@@ -69,8 +71,6 @@ def fit_lag(t, achieved, step: float, fit_delay: bool = False) -> LagFit:
 def step_response_sim(plant: str = "rigid-body", step: float = 0.5, duration: float = 1.5,
                       rate: float = 500.0) -> dict:
     """Commanded-acceleration steps on each axis of the sitl_mock plant, hovering."""
-    from sitl_mock.dynamics import Setpoint, make_plant
-
     out = {}
     n = int(round(duration * rate))
     for axis in range(3):

@@ -27,6 +27,7 @@ Metrics (Section 6.4) from attack onset, on the true state at the plant rate:
 from __future__ import annotations
 
 import math
+import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
 from typing import Optional
@@ -230,8 +231,6 @@ def run_scenario(scenario: Scenario, guard: GuardConfig, gains: dict, plant: Opt
     g = guard_for(scenario, guard, noise, rate)
     args = [(scenario, g, gains, arm, plant, rate, noise, 500.0, setpoint_rate) for arm in arms]
     if jobs > 1 and len(args) > 1:
-        import multiprocessing as mp
-
         with mp.get_context("fork").Pool(min(jobs, len(args))) as pool:
             results = pool.starmap(run_arm, args)
     else:

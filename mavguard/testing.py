@@ -52,6 +52,7 @@ kwargs)`` are factories; everything they started is stopped at teardown.
 from __future__ import annotations
 
 import copy
+import importlib.util
 import json
 import math
 import os
@@ -72,6 +73,13 @@ from sitl_mock.testing import (
     start_vehicle,
     stopping_factory,
 )
+from sitl_mock.attacks import NoAttack
+from sitl_mock.scenario import find_scenario, load_scenario
+
+from . import paths
+from .config import GuardConfig
+from .gcs import LeadIn, ScriptedGcs, tracking_metrics
+from .sim import harmonic_omega
 
 __all__ = [
     "GuardProcess", "Stack", "SitlProcessError", "guard_argv", "start_guard", "start_stack",
@@ -183,8 +191,6 @@ def toml_dumps(doc: dict) -> str:
 
 def shifted_scenario(name: str, t0: float, out_dir: Union[str, Path]) -> Path:
     """A copy of scenario ``name`` with its attack and AUD schedule moved by ``t0`` seconds."""
-    from sitl_mock.scenario import find_scenario
-
     src = find_scenario(name)
     doc = tomllib.loads(src.read_text())
     doc = copy.deepcopy(doc)
@@ -211,12 +217,6 @@ def guard_config_for(scenario_name: str, out_dir: Union[str, Path], base: Option
     """A guard config for a scenario: the shipped one, plus what the paper assumes known
     (a harmonic attack's frequency, Eq. 9's W), plus ``sections`` ({"telemetry": {...}}).
     None when the shipped config needs no change."""
-    from sitl_mock.scenario import load_scenario
-
-    from mavguard import paths
-    from mavguard.config import GuardConfig
-    from mavguard.sim import harmonic_omega
-
     path = base or (str(paths.shipped(paths.DEFAULT_GUARD)) if paths.shipped(paths.DEFAULT_GUARD) else None)
     cfg = GuardConfig.load(path)
     sc = load_scenario(scenario_name)
@@ -277,8 +277,6 @@ class Stack:
     @property
     def onset(self) -> Optional[float]:
         """Vehicle time of the attack onset (None: no attack)."""
-        from sitl_mock.attacks import NoAttack
-
         if self.scenario is None or isinstance(self.scenario.attack, NoAttack):
             return None
         return self.scenario.attack.onset + self.t0
@@ -333,10 +331,6 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
     the guard straight to the vehicle; ``guard=False`` leaves the guard out (the GCS
     then talks to the attacker: ``stack.gcs_url`` is the attacker's upstream).
     """
-    from sitl_mock.scenario import load_scenario
-
-    from .gcs import LeadIn
-
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     st = Stack()
@@ -413,8 +407,6 @@ def fly_scenario(stack: Stack, *, stop_after: bool = True, stop=None, gcs_kwargs
     Gamma_p from onset on the telemetry, per phase), ``statustext`` (what the GCS got),
     ``guard`` (its summary line), ``gcs`` (the flight log summary), ``log`` (FlightLog).
     """
-    from .gcs import ScriptedGcs
-
     if stack.lead_in is None:
         raise ValueError("the stack has no scenario to fly")
     gkw = {"speed_hint": stack.speed, **(gcs_kwargs or {})}
@@ -425,8 +417,6 @@ def fly_scenario(stack: Stack, *, stop_after: bool = True, stop=None, gcs_kwargs
 
 
 def flight_result(stack: Stack, log, guard_summary: Optional[dict]) -> dict:
-    from .gcs import tracking_metrics
-
     lead = stack.lead_in
     flags = []
     if guard_summary:
@@ -508,8 +498,6 @@ def start_mavproxy(master: str, *, out: Union[str, Sequence[str]], work_dir: Uni
     (e.g. ``udpout:127.0.0.1:PORT`` of a GCS listening there); returns at once (a GCS knows
     it is up when the vehicle's frames reach it).  Raises ``ModuleNotFoundError`` naming
     ``MAVPROXY_RECIPE`` if MAVProxy is not installed."""
-    import importlib.util
-
     if importlib.util.find_spec("MAVProxy") is None:
         raise ModuleNotFoundError(f"MAVProxy is not installed; {MAVPROXY_RECIPE}", name="MAVProxy")
     work = Path(work_dir)

@@ -17,7 +17,7 @@ from ..estimation.model import A, B
 
 def design(cfg: GuardConfig) -> tuple[dict, dict]:
     """Solve the three LMI problems; return (gains, report)."""
-    from .lmi import check_theorem3, design_interval, design_rao, design_uio
+    from .lmi import check_theorem3, design_interval, design_rao, design_uio  # cvxpy: slow to import
 
     d = cfg.design
     D = cfg.D

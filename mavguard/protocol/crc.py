@@ -13,6 +13,7 @@ a table-driven pure-Python fallback otherwise.
 
 from __future__ import annotations
 
+import importlib
 from types import MappingProxyType
 from typing import Iterable, Mapping
 
@@ -67,8 +68,6 @@ def crc_extra_table(dialects: Iterable[str] = ("common", "ardupilotmega")) -> Ma
     Raises ``ValueError`` if two dialects disagree on a message id: a CRC check
     against the wrong CRC_EXTRA would reject valid frames.
     """
-    import importlib
-
     table: dict[int, int] = {}
     for name in dialects:
         module = importlib.import_module(f"pymavlink.dialects.v20.{name}")

@@ -61,7 +61,7 @@ def _setpoint_doc(sp, rewritten: bool) -> dict:
 class RecordStage:
     def __init__(self, mcap_path: Optional[str] = None, tlog_path: Optional[str] = None,
                  metadata: Optional[dict] = None):
-        from mavguard.recording import Direction, McapRecorder, TlogWriter
+        from mavguard.recording import Direction, McapRecorder, TlogWriter  # mcap: slow, only to record
 
         self.D = Direction
         self.mcap = McapRecorder(mcap_path, metadata=metadata) if mcap_path else None

@@ -15,7 +15,7 @@ AXES = ("x (north)", "y (east)", "z (down)")
 
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend (no display needed)."""
-    import matplotlib
+    import matplotlib  # slow to import: only the commands that draw figures pay for it
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

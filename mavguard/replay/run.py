@@ -27,7 +27,7 @@ import numpy as np
 
 from ..estimation.calllog import RESTART, CallLog
 from ..estimation.engine import FORWARDED, Engine
-from ..protocol import decode
+from ..protocol import decode, parse_frame
 from ..protocol.errors import ProtocolError
 from ..proxy.detect import DetectStage
 from ..proxy.guard import Guard, GuardOptions
@@ -201,8 +201,6 @@ def guard_pass(path: str, use_attitude: bool = True,
 
 def _guard_setpoint(guard, raw: bytes, wall: float) -> None:
     """A correction the live guard sent on its own: in force at the vehicle from then on."""
-    from ..protocol import parse_frame
-
     try:
         sp = decode(parse_frame(raw))
     except ProtocolError:

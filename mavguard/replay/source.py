@@ -157,6 +157,7 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
 
 
 def _mcap(info: SourceInfo, progress) -> Iterator:
+    # mcap: slow to import, only an MCAP replay needs it
     from ..recording import McapReadError
     from ..recording.mcap_io import iter_mcap_messages
 
@@ -220,7 +221,7 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
 def _mcap_metadata(path: str) -> dict:
     """The recorder's metadata records (best effort: a file without a summary has none)."""
     try:
-        from mcap.reader import make_reader
+        from mcap.reader import make_reader  # slow to import, only an MCAP replay needs it
 
         with open(path, "rb") as f:
             out = {}

@@ -15,10 +15,22 @@ MAVLink 1 frames mixed in, a second vehicle, a GCS that never sends local setpoi
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mav2
+
+from sitl_mock.dynamics import Noise, make_plant
+from sitl_mock.scenario import load_scenario
+
+from ..config import GuardConfig
+from ..estimation.engine import Engine
+from ..estimation.gains import load_gains
+from ..paths import shipped
+from ..recording import TlogWriter
+from ..sim import guard_for, to_reference, to_setpoint
 
 
 @dataclass
@@ -38,21 +50,7 @@ class SynthOptions:
 
 def write_flight_tlog(path: str, opts: SynthOptions, guard=None, gains=None) -> dict:
     """Fly the scenario in lockstep and write its tlog; return what the live engine said."""
-    import os
-
     os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink.dialects.v20 import common as mav2
-
-    from sitl_mock.dynamics import Noise, make_plant
-    from sitl_mock.scenario import load_scenario
-
-    from ..config import GuardConfig
-    from ..estimation.engine import Engine
-    from ..estimation.gains import load_gains
-    from ..paths import shipped
-    from ..recording import TlogWriter
-    from ..sim import guard_for, to_reference, to_setpoint
-
     sc = load_scenario(opts.scenario)
     duration = opts.duration or sc.duration
     kind = opts.plant or sc.plant
