@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from sitl_mock.testing import wait_until
+
 pytestmark = pytest.mark.slow
 
 MAIN = [sys.executable, "-c", "import sys; from mavguard.cli import main; sys.exit(main(sys.argv[1:]))"]
@@ -69,9 +71,12 @@ def test_ctrl_c_stops_every_process_it_started(tmp_path, sig):
             line = p.stdout.readline()
             if "started (" in line:
                 break
-        time.sleep(1.0)  # mid-flight
-        kids = _children(p.pid)
-        assert len(kids) >= 3, kids  # guard, attacker, vehicle
+
+        def started():  # it said "flying": the guard, the attacker and the vehicle run
+            found = _children(p.pid)
+            return found if len(found) >= 3 else None
+
+        kids = wait_until(started, 30, what="the demo's guard, attacker and vehicle")
         os.kill(p.pid, sig)
         out, err = p.communicate(timeout=30)
     finally:
@@ -79,5 +84,5 @@ def test_ctrl_c_stops_every_process_it_started(tmp_path, sig):
             p.kill()
     assert p.returncode == 130, err[-2000:]
     assert "interrupted" in out
-    time.sleep(0.2)
-    assert [k for k in kids if _alive(k)] == []
+    # stopped before the demo exited; the poll only leaves the kernel time to reap them
+    wait_until(lambda: not [k for k in kids if _alive(k)], 5, what=f"the demo's processes {kids} to end")

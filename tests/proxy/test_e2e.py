@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 from pymavlink import mavutil
 
 from mavguard.recording import iter_mcap_records
-from mavguard.testing import fly_scenario, mavguard_stack, start_stack  # noqa: F401 (fixture)
+from mavguard.testing import fly_scenario, start_stack
 
 pytestmark = pytest.mark.slow
 
@@ -191,7 +191,9 @@ async def mavsdk_circle(url: str, lead, t_end: float) -> dict:
                 out["statustext"].append((clock["t"], s.text))
 
         tasks = [asyncio.create_task(watch_clock()), asyncio.create_task(watch_text())]
+        deadline = time.monotonic() + 30
         while clock["t"] is None:
+            assert time.monotonic() < deadline, "MAVSDK gave no ATTITUDE through the guard in 30 s"
             await asyncio.sleep(0.01)
 
         def now():

@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 
 from mavguard.protocol import split
 from mavguard.recording import iter_mcap_frames, iter_tlog
-from mavguard.testing import mavguard_proxy  # noqa: F401 (fixture)
+from sitl_mock.testing import wait_until
 
 from .frames import random_frames
 from .helpers import heartbeat
@@ -58,8 +58,16 @@ class Peer:
                 time.sleep(pause)
 
     def close(self):
+        """Stop receiving; what is left in the socket's buffer is received first (a guard
+        that has been stopped sent everything it will send: the buffer holds the rest)."""
         self._run = False
         self._t.join(timeout=2)
+        self.sock.setblocking(False)
+        while True:
+            try:
+                self.got.append(self.sock.recv(65535))
+            except BlockingIOError:
+                break
         self.sock.close()
 
 
@@ -73,15 +81,6 @@ def _datagrams(frames, seed_shift=0):
     return out
 
 
-def _wait(pred, timeout):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 def test_ten_thousand_random_frames_each_way_byte_identical_in_order(mavguard_proxy, tmp_path):
     vehicle, gcs = Peer(), Peer()
     try:
@@ -91,7 +90,7 @@ def test_ten_thousand_random_frames_each_way_byte_identical_in_order(mavguard_pr
         to_guard = ("127.0.0.1", guard.port)
         prime = heartbeat(autopilot=8, mav_type=6, sysid=255, compid=190)  # the GCS's heartbeat
         gcs.sock.sendto(prime, to_guard)
-        assert _wait(lambda: vehicle.addr is not None, 5), "the guard did not forward the first frame"
+        wait_until(lambda: vehicle.addr is not None, 5, what="the guard to forward the first frame")
         up = _datagrams(random_frames(N, seed=1))
         down = _datagrams(random_frames(N, seed=2), 5)
         t0 = time.monotonic()
@@ -99,10 +98,10 @@ def test_ten_thousand_random_frames_each_way_byte_identical_in_order(mavguard_pr
         b = threading.Thread(target=vehicle.send_all, args=(down, vehicle.addr))
         a.start(), b.start()
         a.join(), b.join()
-        assert _wait(lambda: len(vehicle.got) >= len(up) + 1 and len(gcs.got) >= len(down), 20)
+        wait_until(lambda: len(vehicle.got) >= len(up) + 1 and len(gcs.got) >= len(down), 20,
+                   what="every datagram to arrive")
         wall = time.monotonic() - t0
-        time.sleep(0.2)
-        final = guard.stop()
+        final = guard.stop()  # anything it sent after those is in the peers' buffers: close() reads it
     finally:
         vehicle.close()
         gcs.close()
@@ -147,12 +146,12 @@ def test_garbage_and_unknown_dialect_frames_pass_unchanged(mavguard_proxy):
         unknown = random_frames(200, seed=3, unknown_share=1.0)
         garbage = [b"\x00\x01\x02", b"\xfd\x09garbage", b"hello" + unknown[0] + b"\xfe", bytes(300)]
         gcs.sock.sendto(garbage[0], to_guard)
-        assert _wait(lambda: vehicle.addr is not None, 5)
+        wait_until(lambda: vehicle.addr is not None, 5, what="the guard to forward the first datagram")
         for d in unknown + garbage:
             gcs.sock.sendto(d, to_guard)
             vehicle.sock.sendto(d, vehicle.addr)
-        assert _wait(lambda: len(vehicle.got) == len(unknown) + len(garbage) + 1
-                     and len(gcs.got) == len(unknown) + len(garbage), 10)
+        wait_until(lambda: len(vehicle.got) >= len(unknown) + len(garbage) + 1
+                   and len(gcs.got) >= len(unknown) + len(garbage), 10, what="every datagram to arrive")
         final = guard.stop()
     finally:
         vehicle.close()
