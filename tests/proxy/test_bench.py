@@ -1,4 +1,5 @@
-"""A tiny run of bench/latency.py: it works, and the compensate path really compensates.
+"""A tiny run of bench/latency.py: it works, its report adds up, and the compensate path
+really compensates.
 
 The figures are not asserted (they depend on the machine); ``python bench/latency.py``
 prints them.
@@ -26,8 +27,11 @@ def test_bench_runs_and_reports_ratios(tmp_path):
     res = json.loads(out.read_text())
     for name in ("direct", "asyncio", "compensate"):
         lat, thr = res[name]["latency"], res[name]["throughput"]
-        assert lat["n"] > 50 and lat["lost"] == 0 and lat["median_us"] > 0
-        assert thr["frames"] > 0
-    assert res["compensate"]["guard"]["setpoints_rewritten"] > 0  # the attack path was measured
-    assert res["compensate"]["latency_ratio"] is not None and res["compensate"]["throughput_ratio"] > 0
-    assert "ratio compensate / asyncio" in r.stdout
+        assert lat["n"] > 50 and lat["lost"] == 0 and 0 < lat["median_us"] <= lat["p99_us"]
+        # every filler frame is accounted for: delivered, or counted lost after 50 ms
+        assert thr["frames"] + thr["lost"] == 2 * 500 and thr["frames"] > 0
+    comp, ref = res["compensate"], res["asyncio"]
+    assert comp["guard"]["setpoints_rewritten"] > 0  # the attack path was measured
+    assert comp["throughput_ratio"] == pytest.approx(comp["throughput"]["frames_per_s"]
+                                                     / ref["throughput"]["frames_per_s"])
+    assert comp["latency_ratio"] is not None and "ratio compensate / asyncio" in r.stdout
