@@ -35,11 +35,12 @@ def _make_table() -> tuple[int, ...]:
     return tuple(table)
 
 
-_TABLE = _make_table()
+#: the CRC-16/MCRF4XX byte table (also what the vectorised check in ``batch.py`` steps with)
+TABLE = _make_table()
 
 
 def _x25_py(data, crc: int = 0xFFFF) -> int:
-    table = _TABLE
+    table = TABLE
     for byte in data:
         crc = (crc >> 8) ^ table[(crc ^ byte) & 0xFF]
     return crc

@@ -1,7 +1,7 @@
 """The guard as a daemon: a MAVLink UDP proxy between a ground station and a vehicle.
 
     GCS <--udp--> [ links -> loop (hot path: split, compensate, send) ] <--udp--> vehicle
-                                 |  entries (what the stages need)
+                                 |  typed events (events.py)
                                  v
                   guard (decode, per-vehicle state) -> stages:
                   detect, compensate, telemetry (rates), alert, record, status
@@ -10,12 +10,14 @@ Modules:
 
 - ``links``:      the URL table (udpin / udp / udpout) and the UDP transports
 - ``loop``:       the forwarding loop (``Forwarder``) and where the stages run (thread / inline)
+- ``events``:     the typed events (datagrams, setpoints decoded and interpreted once)
 - ``guard``:      the event stream: decoding, per-vehicle state, hook dispatch, outbox
-- ``vehicle``:    per-sysid state, setpoint interpretation, vehicle clock, rate meter
+- ``vehicle``:    per-sysid state the guard keeps: clock, reference, attitude, rate meter
+- ``autopilot``:  the autopilots' rules: setpoint interpretation, modes, following setpoints
 - ``detect``, ``compensate``, ``telemetry``, ``alert``, ``record``, ``status``: the stages
 - ``daemon``:     ``mavguard proxy`` (options, ready line, signals, summary)
 
-See docs/proxy.md.
+See docs/proxy.md and docs/architecture.md.
 """
 
 from .guard import Guard, GuardOptions

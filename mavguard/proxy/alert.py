@@ -27,8 +27,9 @@ from typing import Optional
 import numpy as np
 
 from mavguard.estimation.detector import FLAG_NAMES
-from mavguard.protocol import statustext_messages
+from mavguard.protocol.build import statustext_messages
 
+from .detect import Estimators
 from .guard import GCS
 
 __all__ = ["AlertStage", "flag_text", "flag_severity"]
@@ -73,13 +74,15 @@ class _Bucket:
 
 
 class AlertStage:
-    def __init__(self, statustext: bool = True, warmup: float = 1.0):
+    def __init__(self, estimators: Estimators, statustext: bool = True, warmup: float = 1.0):
+        self.estimators = estimators
         self.statustext = statustext
         self.warmup = warmup  # the detector's warm-up: no verdict to report during it
         self.guard = None
         self._buckets: dict = {}
         self._pending: dict = {}  # sysid -> (text, severity) of the newest flag state not yet sent
         self.transitions: list = []  # (sysid, t_vehicle, flag, compensated)
+        self._flag: dict = {}  # sysid -> (flag, compensated) last reported
         self._chunk_id = 0
 
     def attach(self, guard) -> None:
@@ -98,15 +101,15 @@ class AlertStage:
                 self.guard.counters["statustext_sent"] += 1
 
     def estimate(self, v, out, smp) -> None:
-        if out.restarted:
-            v.started_t = out.t
-        if v.started_t is not None and out.t - v.started_t < self.warmup:
+        est = self.estimators.get(v.sysid)
+        started = None if est is None else est.started_t
+        if started is not None and out.t - started < self.warmup:
             return  # warming up (after a start, a pause or a restart): no verdict yet
         key = (out.flag, out.compensated)
-        if key == v.flag_key:
+        prev = self._flag.get(v.sysid)
+        if key == prev:
             return
-        prev = v.flag_key
-        v.flag_key = key
+        self._flag[v.sysid] = key
         g = self.guard
         f_norm = float(np.linalg.norm(out.F_hat))
         self.transitions.append((v.sysid, out.t, out.flag, out.compensated))

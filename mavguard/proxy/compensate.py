@@ -29,76 +29,89 @@ from __future__ import annotations
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
-from mavguard.protocol import RemoteProtocolError, SigningKeyRequired, decode, parse_frame, replace_setpoint
-from mavguard.protocol.errors import ProtocolError
+from mavguard.protocol.errors import ProtocolError, RemoteProtocolError, SigningKeyRequired
+from mavguard.protocol.frames import parse_frame
+from mavguard.protocol.messages import decode
+from mavguard.protocol.setpoint import ACCELERATION_IGNORE, FORCE_SET, POSITION_IGNORE, VELOCITY_IGNORE, replace_setpoint
 
+from .detect import Estimators
 from .guard import VEHICLE
-from .vehicle import interpret_setpoint
-
-_POS, _VEL, _ACC, _FORCE = 0x007, 0x038, 0x1C0, 0x200
 
 __all__ = ["CompensateStage"]
 
 
 class CompensateStage:
-    def __init__(self, enabled: bool, signing_key=None, refresh: bool = True):
+    def __init__(self, estimators: Estimators, enabled: bool, signing_key=None, refresh: bool = True):
+        self.estimators = estimators
         self.enabled = enabled
         self.key = signing_key
         self.refresh = refresh
         self.guard = None
         self.errors = 0
         self.refreshes = 0
-        self._last: dict = {}  # sysid -> (decoded GCS setpoint, its reference, signed)
+        self._last: dict = {}  # sysid -> (the GCS's last Setpoint, its reference)
+        self._rewritten: dict = {}  # sysid -> setpoints rewritten
+        self._refused: dict = {}  # sysid -> rewrites refused (signed, no key / bad signature)
 
     def attach(self, guard) -> None:
         self.guard = guard
 
-    def transform(self, frame, now: float):
-        """Bytes to send instead of ``frame`` (a GCS setpoint), or None to send it as it is."""
+    def describe(self, v, doc: dict) -> None:
+        doc["rewritten"] = self._rewritten.get(v.sysid, 0)
+        doc["rewrite_refused"] = self._refused.get(v.sysid, 0)
+
+    def _refuse(self, v, reason: str) -> None:
+        self._refused[v.sysid] = self._refused.get(v.sysid, 0) + 1
+        self.guard.fail_open(v, reason)
+
+    def transform(self, sp, now: float):
+        """Bytes to send instead of the GCS setpoint ``sp`` (``events.Setpoint``), or None to
+        send it as it is.  Decodes and interprets it (once: the guard reuses both) only
+        while the vehicle is compensating."""
         if not self.enabled:
             return None
         g = self.guard
-        try:
-            sp = decode(frame)
-        except ProtocolError:
+        msg = sp.message()
+        if msg is None:
             return None
-        v = g.target(sp.target_system)
-        if v is None or not v.compensating:
+        v = g.target(msg.target_system)
+        if v is None:
+            return None
+        est = self.estimators.get(v.sysid)
+        if est is None or not est.compensating:
             return None
         if g.stalled(now):
             g.fail_open(v, "estimator stalled or queue overflowed")
             return None
+        frame = sp.frame
         try:
-            ref, _ = interpret_setpoint(sp, v.autopilot)
+            ref, _ = sp.interpretation(v.autopilot)
             if ref is None:
                 return None
-            fwd = v.engine.forward(ref, v.clock.now(now))
+            fwd = est.engine.forward(ref, v.clock.now(now))
             if fwd is ref:
                 return None
             if frame.signed and self.key is None:
-                v.rewrite_refused += 1
-                g.fail_open(v, "setpoints are signed and the guard has no --signing-key")
+                self._refuse(v, "setpoints are signed and the guard has no --signing-key")
                 return None
             new = replace_setpoint(frame, position=fwd.position, velocity=fwd.velocity,
                                    acceleration=fwd.acceleration, signing_key=self.key)
         except SigningKeyRequired:
-            v.rewrite_refused += 1
-            g.fail_open(v, "setpoints are signed and the guard has no --signing-key")
+            self._refuse(v, "setpoints are signed and the guard has no --signing-key")
             return None
         except RemoteProtocolError:
-            v.rewrite_refused += 1
-            g.fail_open(v, "a setpoint's signature does not verify with the guard's key")
+            self._refuse(v, "a setpoint's signature does not verify with the guard's key")
             return None
         except Exception as exc:  # noqa: BLE001 - never let a rewrite stop the frame
             self.errors += 1
             g.fail_open(v, f"rewrite failed: {type(exc).__name__}")
             return None
-        v.rewritten += 1
+        self._rewritten[v.sysid] = self._rewritten.get(v.sysid, 0) + 1
         return new
 
     # -- the correction, delivered when it is computed ----------------------------------
     def reference(self, v, sp, ref, wall: float) -> None:
-        self._last[v.sysid] = (sp, ref, v.sp_signed)
+        self._last[v.sysid] = (sp, ref)
 
     def estimate(self, v, out, smp) -> None:
         """Send the GCS's last setpoint again, corrected with the u_c just computed.
@@ -110,23 +123,27 @@ class CompensateStage:
         (time_boot_ms, targets, frame, yaw) with the corrected fields, and is signed
         with the guard's key when it has one.
         """
-        if not (self.enabled and self.refresh and v.compensating):
+        if not (self.enabled and self.refresh):
+            return
+        est = self.estimators.get(v.sysid)
+        if est is None or not est.compensating:
             return
         last = self._last.get(v.sysid)
-        if last is None or last[1] is None or (last[2] and self.key is None):
+        if last is None or last[1] is None or (last[0].signed and self.key is None):
             return
-        sp, ref, _ = last
-        fwd = v.engine.forward(ref, out.t)
+        gsp, ref = last
+        sp = gsp.message()
+        fwd = est.engine.forward(ref, out.t)
         if fwd is ref:
             return
         mask = sp.type_mask
         p = v_ = a = None
         if fwd.position is not None:
-            p, mask = fwd.position, mask & ~_POS
+            p, mask = fwd.position, mask & ~POSITION_IGNORE
         if fwd.velocity is not None:
-            v_, mask = fwd.velocity, mask & ~_VEL
+            v_, mask = fwd.velocity, mask & ~VELOCITY_IGNORE
         if fwd.acceleration is not None:
-            a, mask = fwd.acceleration, mask & ~(_ACC | _FORCE)
+            a, mask = fwd.acceleration, mask & ~(ACCELERATION_IGNORE | FORCE_SET)
         pick = lambda new, old: old if new is None else tuple(float(c) for c in new)  # noqa: E731
         xyz = pick(p, (sp.x, sp.y, sp.z))
         vel = pick(v_, (sp.vx, sp.vy, sp.vz))
@@ -139,10 +156,10 @@ class CompensateStage:
             # in force at the vehicle from when it is sent: what the frame carries
             # (float32), as a replay reads it back, at the time the recording stamps
             try:
-                sent, _ = interpret_setpoint(decode(parse_frame(data)), v.autopilot)
+                sent = decode(parse_frame(data))
             except ProtocolError:
-                sent = None
-            v.engine.forwarded(fwd if sent is None else sent, v.clock.now(wall))
+                return
+            self.guard.guard_setpoint(v, sent, wall)
 
         if self.guard.send(VEHICLE, msg, sent=report) is not None:
             self.refreshes += 1

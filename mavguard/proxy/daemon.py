@@ -20,7 +20,7 @@ from typing import Optional
 from mavguard.estimation.engine import Engine
 from mavguard.options import UserError, guard_config, guard_gains
 
-from .detect import DetectStage
+from .detect import DetectStage, Estimators
 from .guard import Guard, GuardOptions
 from .links import LinkError, open_link
 from .loop import Forwarder, StopFlag
@@ -108,7 +108,8 @@ def _signing_key(text: Optional[str]) -> Optional[bytes]:
 
 
 def build(args, log=None):
-    """(forwarder, guard, record stage, info) from parsed arguments; ``UserError`` for mistakes."""
+    """(forwarder, guard, record stage, alert stage, info) from parsed arguments; ``UserError``
+    for mistakes."""
     # what only the proxy runs (its configuration's dataclasses, the stages): imported here,
     # so that the other commands, which all build this parser, do not compile it
     from mavguard.config import ConfigError
@@ -179,11 +180,14 @@ def build(args, log=None):
         gcs.close()
         vehicle.close()
         raise UserError(f"cannot write the recording: {exc.strerror or exc}") from None
-    compensate = CompensateStage(args.mode == "compensate", key, refresh=not args.no_refresh)
-    stages = [DetectStage(make_engine, args.mode), compensate,
+    estimators = Estimators(make_engine, args.mode)
+    if record is not None:
+        record.estimators = estimators
+    compensate = CompensateStage(estimators, args.mode == "compensate", key, refresh=not args.no_refresh)
+    alert = AlertStage(estimators, statustext=not args.no_statustext, warmup=cfg.detector.warmup)
+    stages = [DetectStage(estimators), compensate,
               TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
-              AlertStage(statustext=not args.no_statustext, warmup=cfg.detector.warmup),
-              StatusStage(args.status_interval)]
+              alert, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
@@ -198,7 +202,7 @@ def build(args, log=None):
     if args.mode == "compensate" and comp_mode == "none":
         guard.log({"event": "warning", "text": "--mode compensate with [compensation] mode = none: "
                    "nothing will be corrected"})
-    return fwd, guard, record, info
+    return fwd, guard, record, alert, info
 
 
 def _emit(doc: dict) -> None:
@@ -210,7 +214,7 @@ def run(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be positive")
     t0 = time.monotonic()
-    fwd, guard, record, info = build(args)
+    fwd, guard, record, alert, info = build(args)
     stop = StopFlag()
 
     def handler(signum, _frame):
@@ -218,7 +222,7 @@ def run(args) -> int:
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        signal.set_wakeup_fd(fwd._wake_w, warn_on_full_buffer=False)
+        signal.set_wakeup_fd(fwd.wakeup_fd, warn_on_full_buffer=False)
     except (ValueError, OSError):
         pass
     _emit({"event": "ready", "program": PROGRAM, "pid": os.getpid(), "gcs": fwd.gcs.url,
@@ -240,12 +244,11 @@ def run(args) -> int:
             fwd.close()
             for s, h in old.items():
                 signal.signal(s, h)
-    _emit(summary(fwd, guard, record, reason, time.monotonic() - t0))
+    _emit(summary(fwd, guard, record, alert, reason, time.monotonic() - t0))
     return 0
 
 
-def summary(fwd, guard, record, reason: str, wall: float) -> dict:
-    alert = next((s for s in guard.stages if type(s).__name__ == "AlertStage"), None)
+def summary(fwd, guard, record, alert, reason: str, wall: float) -> dict:
     flags = [] if alert is None else [
         {"sysid": s, "t": round(t, 4), "flag": f, "compensated": c} for s, t, f, c in alert.transitions[-500:]]
     return {"event": "stopped", "program": PROGRAM, "reason": reason, "wall_s": round(wall, 3),
@@ -253,6 +256,6 @@ def summary(fwd, guard, record, reason: str, wall: float) -> dict:
             "guard": {**guard.counters, "longest_batch_ms": round(1e3 * guard.longest_batch[0], 3),
                       "longest_batch_entries": guard.longest_batch[1],
                       "longest_loop_gap_ms": round(1e3 * fwd.longest_gap, 3)},
-            "vehicles": {str(k): v.summary() for k, v in guard.vehicles.items()},
+            "vehicles": {str(k): guard.summary(v) for k, v in guard.vehicles.items()},
             "flags": flags, "recording": {} if record is None else record.counts(),
             "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}

@@ -1,34 +1,42 @@
-"""The guard's event stream: decode what the forwarding loop saw and dispatch it to stages.
+"""The guard's event stream: the typed events of the forwarding loop, dispatched to stages.
 
 The forwarding loop (``loop.py``) sends every datagram first and then hands what it
-saw to ``Guard.process`` as *entries* (in arrival order, both directions on one
-queue).  ``Guard`` decodes the few message ids the stages need, keeps the
-per-vehicle state (``vehicle.py``) and calls the stages' hooks, mitmproxy style:
-each stage is a small class whose methods are named after the hooks it handles.
+saw to ``Guard.process`` as typed events (``events.py``: ``GcsDatagram``,
+``VehicleDatagram``; in arrival order, both directions on one queue); a replay's
+reader (``replay/reader.py``) makes the same events from a file, so the same code
+makes every decision live and offline.  ``Guard`` decodes the few message ids the
+stages need (``VEHICLE_INTEREST``; setpoints once, in ``events.Setpoint``), keeps
+the per-vehicle state (``vehicle.py``) and calls the stages' hooks, mitmproxy style:
+each stage is a small class whose methods are named after the hooks it handles, and
+keeps what it needs per vehicle itself.
 
-Hooks (all optional; ``v`` is a ``VehicleState``, ``wall`` the monotonic wall time
-at which the loop received the datagram):
+Hooks (all optional; ``v`` is a ``VehicleState``, ``wall`` the guard-clock time at
+which the loop received the datagram):
 
     vehicle_created(v)                       a new sysid was seen
     heartbeat(v, msg, wall)                  HEARTBEAT from the vehicle's autopilot
     command_ack(v, msg, wall)                COMMAND_ACK from the vehicle
+    reboot(v)                                the vehicle's clock went back: it rebooted
     state(v, msg, wall)                      every LOCAL_POSITION_NED
     sample(v, sample)                        the newest LOCAL_POSITION_NED, to estimate on
     estimate(v, out, sample)                 after the engine stepped (``Output``)
-    reference(v, sp, ref, wall)              a GCS setpoint to this vehicle (trusted reference)
-    forwarded(v, sp_sent, rewritten, wall)   the setpoint the vehicle was sent in its place
-    raw(direction, t_ns, items, replaced)    every datagram's frames and garbage
-    guard_frame(direction, data, t_ns)       a frame the guard originated
+    reference(v, sp, ref, wall)              a GCS setpoint (``Setpoint``) to this vehicle, its reference
+    forwarded(v, sp, wall)                   ... and what the vehicle was sent in its place (``sp.sent()``)
+    guard_setpoint(v, msg, wall)             a setpoint the guard sent itself (a correction refresh)
+    raw(direction, datagram)                 every datagram (only while recording)
+    guard_frame(direction, data, t_ns)       a frame the guard originated (only while recording)
     event(ev)                                an alert / warning / state change (dict)
     status(doc)                              the periodic status (dict)
-    tick(now)                                periodic (about every ``tick_interval`` s)
+    describe(v, doc)                         add the stage's per-vehicle figures to a summary
+    tick(now)                                periodic
     done()                                   shutdown: close files
 
 The hot path has one hook of its own, called before the GCS datagram is sent:
-``transform(frame, now) -> bytes | None`` (the compensate stage).
+``CompensateStage.transform(setpoint, now) -> bytes | None``.
 
 Stages never touch sockets: frames the guard originates go through ``send`` into an
-outbox that the forwarding loop drains.
+outbox that the forwarding loop drains (``connect`` gives the guard the loop's
+wake-up and link counters).
 """
 
 from __future__ import annotations
@@ -40,28 +48,21 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from mavguard.protocol import (
-    Attitude,
-    CommandAck,
-    Frame,
-    Heartbeat,
-    LocalPositionNed,
-    SetPositionTargetLocalNed,
-    Signer,
-    Verdict,
-    Verifier,
-    decode,
-    encode_message,
-)
+from mavguard.protocol.build import encode_message
 from mavguard.protocol.errors import ProtocolError
+from mavguard.protocol.frames import Frame
+from mavguard.protocol.messages import Attitude, CommandAck, Heartbeat, LocalPositionNed, decode
+from mavguard.protocol.signing import Signer, Verdict, Verifier
 
+from .autopilot import AUTOPILOT_INVALID, MAV_TYPE_GCS
 from .clock import now as clock_now
 from .clock import us_of
-from .vehicle import AUTOPILOT_INVALID, MAV_TYPE_GCS, AttitudeSample, VehicleState, interpret_setpoint
+from .events import GcsDatagram, GuardSetpoint, Telemetry, VehicleDatagram
+from .vehicle import AttitudeSample, VehicleState
 
-__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS"]
+__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST"]
 
-# entry kinds (first element of a queue entry)
+# directions
 GCS = 0
 VEHICLE = 1
 
@@ -69,14 +70,11 @@ MSG_HEARTBEAT = Heartbeat.MSG_ID
 MSG_ATTITUDE = Attitude.MSG_ID
 MSG_LPN = LocalPositionNed.MSG_ID
 MSG_ACK = CommandAck.MSG_ID
-MSG_SETPOINT = SetPositionTargetLocalNed.MSG_ID
 #: message ids from the vehicle that the stages need even without recording
 VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK))
-#: ... and from the GCS
-GCS_INTEREST = frozenset((MSG_SETPOINT,))
 
-HOOKS = ("vehicle_created", "heartbeat", "command_ack", "state", "sample", "estimate", "reference",
-         "forwarded", "raw", "guard_frame", "event", "status", "tick", "done")
+HOOKS = ("vehicle_created", "heartbeat", "command_ack", "reboot", "state", "sample", "estimate", "reference",
+         "forwarded", "guard_setpoint", "raw", "guard_frame", "event", "status", "describe", "tick", "done")
 
 MAX_VEHICLES = 32
 
@@ -93,13 +91,11 @@ class GuardOptions:
     request_rates: bool = True
     max_behind: float = 0.1  # vehicle s: samples older than this when processed, for as long -> fail-open
     stall: float = 0.25  # wall s: the estimator busy this long on one batch -> fail-open
-    max_queue: int = 20000  # entries waiting for the stages; beyond: dropped, fail-open
     ref_timeout: float = 1.0  # vehicle s without a setpoint: the reference stopped
     attitude_wait: float = 0.002  # wall s to wait for the ATTITUDE of a sample's time
     recover_after: float = 1.0  # wall s of healthy estimation before compensation resumes
     alert_interval: float = 1.0  # wall s between STATUSTEXTs (burst of 3)
     status_interval: float = 1.0  # wall s between status lines (0: none)
-    tick_interval: float = 0.1
 
 
 @dataclass
@@ -120,16 +116,22 @@ class Guard:
     """The stages' shared context (vehicles, identity, outbox) and the hook dispatcher."""
 
     def __init__(self, options: GuardOptions, stages: list, *, recording: bool = False,
-                 log: Optional[Callable[[str], None]] = None, clock: Callable[[], float] = clock_now,
-                 use_attitude: bool = True):
+                 log: Optional[Callable[[str], None]] = None,
+                 clock: Optional[Callable[[], float]] = clock_now, use_attitude: bool = True):
+        """``clock``: the guard's clock (``clock.now``); None: the events' own receive times
+        (a replay: "now" is the receive time of the event being handled)."""
         self.opts = options
         self.stages = list(stages)
         self.recording = recording
-        self.clock = clock
+        self._event_wall = 0.0
+        self.clock = clock if clock is not None else (lambda: self._event_wall)
+        self._on_event_clock = clock is None
         self.use_attitude = use_attitude
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.vehicles: dict[int, VehicleState] = {}
         self._hooks = {h: [getattr(s, h) for s in self.stages if hasattr(s, h)] for h in HOOKS}
+        #: ``fn(v, reason) -> bool`` (newly failed open) of the stages that keep fail-open state
+        self.on_fail_open: list = []
         for s in self.stages:
             if hasattr(s, "attach"):
                 s.attach(self)
@@ -140,7 +142,8 @@ class Guard:
         self._seq: dict[tuple[int, int], int] = {}
         #: frames the guard originates: (direction, bytes); drained by the forwarding loop
         self.outbox: deque = deque()
-        self.wake: Callable[[], None] = lambda: None  # set by the loop (thread mode)
+        self._wake: Callable[[], None] = lambda: None
+        self._link_stats: Callable[[], dict] = dict
         self._notices: deque = deque()  # fail-open requests from the hot path
         self._waiting: dict[int, Sample] = {}  # samples waiting for their ATTITUDE
         self._wait_deadline: dict[int, float] = {}
@@ -154,6 +157,32 @@ class Guard:
         self._in_batch = False
         self._after: list = []
         self._stage_error_logged: set = set()
+
+    # -- the loop's side -------------------------------------------------------------
+    def connect(self, wake: Callable[[], None], link_stats: Callable[[], dict]) -> None:
+        """The forwarding loop's wake-up (call when the outbox has frames) and its
+        link counters (for status and the summary)."""
+        self._wake = wake
+        self._link_stats = link_stats
+
+    def wake(self) -> None:
+        self._wake()
+
+    def link_stats(self) -> dict:
+        return self._link_stats()
+
+    def overload(self, on: bool) -> None:
+        """The stages cannot keep up (the queue is full): forward unchanged until cleared."""
+        if on and not self.overloaded:
+            for v in list(self.vehicles.values()):
+                self.fail_open(v, "stages overloaded: queue full")
+        self.overloaded = on
+
+    def summary(self, v: VehicleState) -> dict:
+        """``v``'s summary: what the guard knows and what each stage adds (``describe``)."""
+        doc = v.summary()
+        self.dispatch("describe", v, doc)
+        return doc
 
     # -- dispatch -------------------------------------------------------------------
     def dispatch(self, hook: str, *args) -> None:
@@ -226,12 +255,22 @@ class Guard:
 
     # -- fail-open ---------------------------------------------------------------------
     def fail_open(self, v: VehicleState, reason: str) -> None:
-        """Stop rewriting ``v``'s setpoints at once (any thread); the stages hear of it next."""
-        if v.fail_open is None:
-            v.fail_open = reason
-            v.fail_open_since = self.clock()
-            v.healthy_since = None
-            self._notices.append((v.sysid, reason))
+        """Stop rewriting ``v``'s setpoints at once (any thread, the hot path too): the
+        ``fail_open`` callables the stages registered run now (they must only set
+        state), and the event follows with the next batch or ``flush_notices``."""
+        for fn in self.on_fail_open:
+            if fn(v, reason):
+                self._notices.append((v.sysid, reason))
+
+    def flush_notices(self) -> None:
+        """Report the fail-opens requested since the last call (the stages' thread)."""
+        while self._notices:
+            sysid, reason = self._notices.popleft()
+            v = self.vehicles.get(sysid)
+            if v is not None:
+                self.counters["fail_open_events"] += 1
+                self.event("fail_open", f"mavguard: FAIL-OPEN, setpoints unchanged: {reason}"[:150],
+                           "critical", v, statustext=True, reason=reason)
 
     def stalled(self, now: float) -> bool:
         """The stages are stuck on one batch or the queue overflowed: forward unchanged."""
@@ -287,29 +326,41 @@ class Guard:
             fn()
 
     def process(self, batch) -> None:
-        """Handle a batch of entries from the forwarding loop (arrival order).
+        """Handle a batch of events from the forwarding loop or a reader (arrival order).
 
-        Every decision depends on the entries and their receive times only, never on
-        when the batch is processed, so a replay of the recording (one entry at a
+        Every decision depends on the events and their receive times only, never on
+        when the batch is processed, so a replay of the recording (one event at a
         time, on the file's clock) makes the same ones: a sample waiting for its
         ATTITUDE is estimated on as soon as that ATTITUDE is handled, or before the
-        first entry received after its deadline, or when the next sample of its
+        first event received after its deadline, or when the next sample of its
         vehicle arrives; none is dropped (except the one waiting when the vehicle
         reboots: it is on the old clock).
         """
         t_start = self.busy_since = self.clock()
         self._in_batch = True
+        counters = self.counters
         try:
-            self._take_notices()
-            for entry in batch:
-                self.counters["entries"] += 1
-                wall = entry[2]
+            if self._notices:
+                self.flush_notices()
+            on_event_clock = self._on_event_clock
+            for ev in batch:
+                counters["entries"] += 1
+                wall = ev.wall
+                if on_event_clock:
+                    self._event_wall = wall
                 if self._waiting:
-                    self._run_waiting(wall)  # deadlines that passed before this entry arrived
-                if entry[0] == GCS:
-                    self._from_gcs(entry)
+                    self._run_waiting(wall)  # deadlines that passed before this event arrived
+                kind = type(ev)
+                if kind is VehicleDatagram:
+                    self._from_vehicle(ev)
+                elif kind is GcsDatagram:
+                    self._from_gcs(ev)
+                elif kind is GuardSetpoint:
+                    v = self.target(ev.msg.target_system)
+                    if v is not None:
+                        self.guard_setpoint(v, ev.msg, wall)
                 else:
-                    self._from_vehicle(entry)
+                    raise TypeError(f"not a guard event: {kind.__name__}")
                 if self._waiting:
                     self._run_waiting(wall)
         finally:
@@ -319,12 +370,18 @@ class Guard:
                 try:
                     fn()
                 except Exception as exc:  # a stage's bug must not stop the link
-                    self.counters["stage_errors"] += 1
+                    counters["stage_errors"] += 1
                     self.log({"event": "stage_error", "stage": "after_batch", "error": repr(exc)})
             self.busy_since = None
             took = self.clock() - t_start
             if took > self.longest_batch[0]:
                 self.longest_batch = (took, len(batch))
+
+    def guard_setpoint(self, v: VehicleState, msg, wall: float) -> None:
+        """A setpoint the guard sent to ``v`` itself (a correction refresh), in force at
+        the vehicle from ``wall`` on: live the compensate stage reports it when it is
+        stamped, a replay reads it from the recording."""
+        self.dispatch("guard_setpoint", v, msg, wall)
 
     def next_deadline(self) -> Optional[float]:
         return min(self._wait_deadline.values()) if self._wait_deadline else None
@@ -350,25 +407,31 @@ class Guard:
         self.dispatch("sample", v, smp)
 
     def _attach_attitude(self, v: VehicleState, smp: Sample) -> None:
-        cands = [a for a in (v.attitude, v.attitude_prev) if a is not None]
-        if not cands:
+        best, prev = v.attitude, v.attitude_prev  # the nearest in time (the newer on a tie), extrapolated
+        if best is None:
+            best = prev
+        elif prev is not None and abs(prev.t - smp.t) < abs(best.t - smp.t):
+            best = prev
+        if best is None:
             return
-        best = min(cands, key=lambda a: abs(a.t - smp.t))  # the nearest in time, then extrapolated
         smp.attitude = best.at(smp.t)
         smp.att_t = best.t
 
     def idle(self, now: float) -> None:
-        """Deadlines and periodic work when no entry came (called by the loop)."""
+        """Deadlines and periodic work when no event came (called by the loop)."""
+        if self._on_event_clock:
+            self._event_wall = now
         self.busy_since = now
         try:
-            self._take_notices()
+            if self._notices:
+                self.flush_notices()
             if self._waiting:
                 self._run_waiting(now)
         finally:
             self.busy_since = None
 
     def tick(self, now: float) -> None:
-        self._take_notices()
+        self.flush_notices()
         self.dispatch("tick", now)
 
     def done(self) -> None:
@@ -376,33 +439,21 @@ class Guard:
             self._run_waiting(self.clock(), force=True)
         self.dispatch("done")
 
-    def _take_notices(self) -> None:
-        while self._notices:
-            sysid, reason = self._notices.popleft()
-            v = self.vehicles.get(sysid)
-            if v is not None:
-                self.counters["fail_open_events"] += 1
-                self.event("fail_open", f"mavguard: FAIL-OPEN, setpoints unchanged: {reason}"[:150],
-                           "critical", v, statustext=True, reason=reason)
-
-    def _from_gcs(self, entry) -> None:
-        _, t_ns, wall, items, replaced = entry
+    def _from_gcs(self, dg: GcsDatagram) -> None:
         if self.recording:
-            self.dispatch("raw", GCS, t_ns, items, replaced)
-        for item in items:
-            if type(item) is not Frame or item.msgid != MSG_SETPOINT:
-                continue
-            try:
-                sp = decode(item)
-            except ProtocolError:
+            self.dispatch("raw", GCS, dg)
+        for sp in dg.setpoints:
+            msg = sp.message()
+            if msg is None:
                 self.counters["decode_errors"] += 1
                 continue
-            v = self.target(sp.target_system)
+            v = self.target(msg.target_system)
             if v is None:
                 continue
+            wall = dg.wall
             v.setpoints += 1
-            v.sp_signed = item.signed
-            ref, why = interpret_setpoint(sp, v.autopilot)
+            v.sp_signed = sp.signed
+            ref, why = sp.interpretation(v.autopilot)
             if ref is None:
                 v.setpoints_unusable += 1
                 if v.ref_problem != why:
@@ -418,41 +469,40 @@ class Guard:
                 v.ref = ref
                 v.ref_t = v.clock.now(wall)
             self.dispatch("reference", v, sp, ref, wall)
-            new = replaced.get(item) if replaced else None
-            if new is not None:
-                try:
-                    sent = decode(Frame(new, 0, len(new), MSG_SETPOINT, item.crc_status))
-                except ProtocolError:
-                    sent = sp
-            else:
-                sent = sp
-            self.dispatch("forwarded", v, sent, new is not None, wall)
+            self.dispatch("forwarded", v, sp, wall)
 
-    def _from_vehicle(self, entry) -> None:
-        _, t_ns, wall, items = entry
-        if self.recording:
-            self.dispatch("raw", VEHICLE, t_ns, items, None)
+    def _telemetry(self, items) -> list:
+        """The frames of ``VEHICLE_INTEREST`` in a datagram's items, decoded."""
+        out = []
         for item in items:
-            if type(item) is not Frame:
-                continue
-            mid = item.msgid
-            if mid not in VEHICLE_INTEREST:
+            if type(item) is not Frame or item.msgid not in VEHICLE_INTEREST:
                 continue
             try:
                 msg = decode(item)
             except ProtocolError:
                 self.counters["decode_errors"] += 1
                 continue
-            sysid = item.sysid
+            out.append(Telemetry(item.msgid, item.sysid, item.compid, msg, item))
+        return out
+
+    def _from_vehicle(self, dg: VehicleDatagram) -> None:
+        if self.recording:
+            self.dispatch("raw", VEHICLE, dg)
+        tel = dg.telemetry
+        if tel is None:
+            tel = self._telemetry(dg.items)
+        wall = dg.wall
+        for tm in tel:
+            mid, msg, sysid = tm.msgid, tm.msg, tm.sysid
             if mid == MSG_HEARTBEAT:
                 if msg.autopilot == AUTOPILOT_INVALID or msg.type == MAV_TYPE_GCS:
                     continue  # a GCS, a companion, the guard itself: not a vehicle
                 v = self.vehicle(sysid)
-                if v is None or (v.compid is not None and item.compid != v.compid):
+                if v is None or (v.compid is not None and tm.compid != v.compid):
                     continue
-                if not self._verified(item, v):
+                if not self._verified(tm.frame, v):
                     continue
-                v.compid = item.compid
+                v.compid = tm.compid
                 v.autopilot, v.mav_type = msg.autopilot, msg.type
                 v.base_mode, v.custom_mode = msg.base_mode, msg.custom_mode
                 self.dispatch("heartbeat", v, msg, wall)
@@ -466,9 +516,9 @@ class Guard:
                 v = self.vehicle(sysid)
                 if v is None:
                     continue
-            if v.compid is not None and item.compid != v.compid:
+            if v.compid is not None and tm.compid != v.compid:
                 continue  # another component's (a gimbal's ATTITUDE ...)
-            if not self._verified(item, v):
+            if not self._verified(tm.frame, v):
                 continue
             t = msg.time_boot_ms / 1000.0
             if mid == MSG_ATTITUDE:
@@ -512,12 +562,11 @@ class Guard:
         v.attitude = None
         v.attitude_prev = None
         v.ref_t = None  # the old stamps are on the old clock
-        v.behind_since = None
         v.ref = None  # and a rebooted autopilot has forgotten the setpoint: wait for the next
         v.ref_problem = None
-        v.requested_at = None
         self._waiting.pop(v.sysid, None)
         self._wait_deadline.pop(v.sysid, None)
+        self.dispatch("reboot", v)
         self.event("reboot", f"mavguard: vehicle rebooted (time_boot {last:.1f} -> {t:.1f} s)",
                    "warning", v, statustext=True)
 

@@ -38,16 +38,17 @@ import sys
 import threading
 from typing import Optional
 
-from mavguard.protocol import Frame, join, split
+from mavguard.protocol.frames import Frame, join, split
+from mavguard.protocol.messages import LocalPositionNed
 
 from .clock import now as clock_now, now_us, seconds
-from .guard import GCS, VEHICLE, VEHICLE_INTEREST, Guard
+from .events import MSG_SETPOINT, GcsDatagram, Setpoint, VehicleDatagram
+from .guard import VEHICLE, VEHICLE_INTEREST, Guard
 
 __all__ = ["Forwarder", "StopFlag", "PIPELINES"]
 
 PIPELINES = ("thread", "inline")
-_MSG_SETPOINT = 84
-_MSG_LPN = 32
+_MSG_LPN = LocalPositionNed.MSG_ID
 _STOP = object()
 
 
@@ -105,8 +106,12 @@ class Forwarder:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._woken = False
-        guard.wake = self._wake
-        guard.link_stats = self.stats
+        guard.connect(self._wake, self.stats)
+
+    @property
+    def wakeup_fd(self) -> int:
+        """A descriptor whose write wakes the loop (``signal.set_wakeup_fd``)."""
+        return self._wake_w
 
     # -- helpers --------------------------------------------------------------------
     def _wake(self) -> None:
@@ -129,16 +134,13 @@ class Forwarder:
     def _enqueue(self, entry) -> None:
         if self.pipeline == "inline":
             if not self._inline:
-                self._inline_first = entry[2]
+                self._inline_first = entry.wall
             self._inline.append(entry)
             return
         q = self._q
         if q.qsize() >= self.max_queue:
             self.entries_dropped += 1
-            if not self.guard.overloaded:
-                self.guard.overloaded = True
-                for v in list(self.guard.vehicles.values()):
-                    self.guard.fail_open(v, "stages overloaded: queue full")
+            self.guard.overload(True)
             return
         q.put(entry)
 
@@ -156,31 +158,30 @@ class Forwarder:
             if data is None:
                 break
             items = split(data)
-            repl = None
-            want = recording
+            sps = None
             n = 0
             for it in items:
                 if type(it) is Frame:
                     n += 1
-                    if it.msgid == _MSG_SETPOINT:
-                        want = True
+                    if it.msgid == MSG_SETPOINT:
+                        sp = Setpoint(it)
                         if transform is not None:
-                            new = transform(it, now)
-                            if new is not None:
-                                if repl is None:
-                                    repl = {}
-                                repl[it] = new
+                            sp.new = transform(sp, now)
+                        if sps is None:
+                            sps = []
+                        sps.append(sp)
                 else:
                     self.garbage_bytes += it.end - it.offset
-            if repl is None:
+            repl = None if sps is None else {sp.frame: sp.new for sp in sps if sp.new is not None}
+            if not repl:
                 send(data)
             else:
                 send(join(items, repl))
                 self.rewritten += len(repl)
             self.frames_gcs += n
             self.datagrams_gcs += 1
-            if want:
-                self._enqueue((GCS, t_ns, now, items, repl))
+            if sps is not None or recording:
+                self._enqueue(GcsDatagram(now, t_ns, items, sps or []))
 
     def _from_vehicle(self) -> None:
         us = now_us()
@@ -211,7 +212,7 @@ class Forwarder:
             self.frames_vehicle += n
             self.datagrams_vehicle += 1
             if want:
-                self._enqueue((VEHICLE, t_ns, now, items))
+                self._enqueue(VehicleDatagram(now, t_ns, items))
 
     def _flush_outbox(self) -> None:
         box = self.guard.outbox
@@ -254,7 +255,7 @@ class Forwarder:
                 if batch:
                     g.process(batch)
                     if g.overloaded and q.qsize() < self.max_queue // 2:
-                        g.overloaded = False
+                        g.overload(False)
                 now = clock_now()
                 if not batch:
                     g.idle(now)
@@ -265,7 +266,7 @@ class Forwarder:
                     return
         except BaseException as exc:  # the link stays up; the stages are gone: fail-open everything
             self._worker_error = exc
-            g.overloaded = True
+            g.overload(True)
             g.log({"event": "stages_crashed", "error": repr(exc)})
 
     # -- the loop ------------------------------------------------------------------------

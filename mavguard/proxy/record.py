@@ -37,9 +37,10 @@ from typing import Optional
 import numpy as np
 
 from mavguard.estimation.detector import FLAG_NAMES
-from .clock import us_of
-from mavguard.protocol import Frame, setpoint_content
+from mavguard.protocol.frames import Frame
+from mavguard.protocol.setpoint import setpoint_content
 
+from .clock import us_of
 from .guard import GCS
 
 __all__ = ["RecordStage", "LINK_FROM_VEHICLE", "LINK_ORIGINAL", "LINK_TO_GCS", "LINK_TO_VEHICLE"]
@@ -60,7 +61,7 @@ def _setpoint_doc(sp, rewritten: bool) -> dict:
 
 class RecordStage:
     def __init__(self, mcap_path: Optional[str] = None, tlog_path: Optional[str] = None,
-                 metadata: Optional[dict] = None):
+                 metadata: Optional[dict] = None, estimators=None):
         from mavguard.recording import Direction, McapRecorder, TlogWriter  # mcap: slow, only to record
 
         self.D = Direction
@@ -71,6 +72,7 @@ class RecordStage:
             if self.mcap is not None:
                 self.mcap.close()
             raise
+        self.estimators = estimators  # detect.Estimators: the flag channel says the engine's mode
         self.guard = None
         self.tlog_records = 0
         self.failed: Optional[str] = None
@@ -83,8 +85,12 @@ class RecordStage:
         return us_of(wall) * 1000  # the guard's clock is in epoch microseconds (clock.py)
 
     # -- raw frames --------------------------------------------------------------------
-    def _raw(self, direction: int, t_ns: int, items, replaced) -> None:
+    def _raw(self, direction: int, dg) -> None:
         mc, tl = self.mcap, self.tlog
+        t_ns, items = dg.t_ns, dg.items
+        replaced = None
+        if direction == GCS and dg.setpoints:
+            replaced = {sp.frame: sp.new for sp in dg.setpoints if sp.new is not None}
         D = self.D
         dname = D.GCS_TO_VEHICLE if direction == GCS else D.VEHICLE_TO_GCS
         link = LINK_TO_VEHICLE if direction == GCS else LINK_FROM_VEHICLE
@@ -127,14 +133,14 @@ class RecordStage:
 
     def _reference(self, v, sp, ref, wall: float) -> None:
         if self.mcap is not None:
-            doc = _setpoint_doc(sp, False)
+            doc = _setpoint_doc(sp.message(), False)
             doc["sysid"] = v.sysid
             doc["usable"] = ref is not None
             self.mcap.record("/guard/reference", doc, self._ns(wall), v.clock.now(wall))
 
-    def _forwarded(self, v, sp, rewritten: bool, wall: float) -> None:
+    def _forwarded(self, v, sp, wall: float) -> None:
         if self.mcap is not None:
-            doc = _setpoint_doc(sp, rewritten)
+            doc = _setpoint_doc(sp.sent(), sp.new is not None)
             doc["sysid"] = v.sysid
             self.mcap.record("/guard/forwarded", doc, self._ns(wall), v.clock.now(wall))
 
@@ -144,9 +150,11 @@ class RecordStage:
             return
         t_ns = self._ns(self.guard.clock())
         t = out.t
+        est = None if self.estimators is None else self.estimators.get(v.sysid)
         mc.record("/guard/flag", {"sysid": v.sysid, "flag": out.flag, "name": FLAG_NAMES[out.flag],
                                   "compensated": out.compensated, "compensating": out.compensating,
-                                  "engine_mode": v.engine_mode, "fail_open": v.fail_open is not None},
+                                  "engine_mode": None if est is None else est.mode,
+                                  "fail_open": est is not None and est.fail_open is not None},
                   t_ns, t)
         mc.record("/guard/estimate", {"sysid": v.sysid, "F_hat": out.F_hat, "u_c": out.u_c,
                                       "F_hat_norm": float(np.linalg.norm(out.F_hat)),

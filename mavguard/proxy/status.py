@@ -1,7 +1,7 @@
 """Status: one line on stderr every ``status_interval`` wall seconds, and ``/guard/status``.
 
     mavguard: sys 1 px4 offboard | flag 1 under attack, compensated | |F_hat| 3.21 m/s^2 |
-    telemetry 49.9 Hz | frames gcs>veh 1234 veh>gcs 5678 rewritten 200 | estimator 231 us, skipped 0
+    telemetry 49.9 Hz | frames gcs>veh 1234 veh>gcs 5678 rewritten 200 | estimator 231 us
 
 (one line; a vehicle that is paused says why instead of the flag).  The same numbers go
 to the ``status`` hook as a dict, which the record stage writes to ``/guard/status``.
@@ -20,7 +20,8 @@ __all__ = ["StatusStage"]
 
 
 class StatusStage:
-    def __init__(self, interval: float, write: Optional[Callable[[str], None]] = None):
+    def __init__(self, estimators, interval: float, write: Optional[Callable[[str], None]] = None):
+        self.estimators = estimators  # detect.Estimators
         self.interval = interval
         self.write = write or (lambda line: print(line, file=sys.stderr, flush=True))
         self.guard = None
@@ -42,26 +43,27 @@ class StatusStage:
 
     def emit(self) -> dict:
         g = self.guard
-        link = g.link_stats() if hasattr(g, "link_stats") else {}
+        link = g.link_stats()
         parts = []
         vehicles = {}
         for v in list(g.vehicles.values()):
-            out = v.out
-            s = v.summary()
+            est = self.estimators.get(v.sysid)
+            out = None if est is None else est.out
+            s = g.summary(v)
             vehicles[str(v.sysid)] = s
             head = f"sys {v.sysid} {v.name} {v.mode}"
-            if out is None or not v.active:
-                state = f"paused: {v.pause_reason}" if v.pause_reason else "waiting"
+            if out is None or not est.active:
+                state = f"paused: {est.pause_reason}" if est is not None and est.pause_reason else "waiting"
                 fpart = ""
             else:
                 state = f"flag {out.flag} {FLAG_NAMES[out.flag]}" + (", compensated" if out.compensated else "")
-                if v.fail_open:
+                if est.fail_open:
                     state += " [FAIL-OPEN]"
                 fpart = f" | |F_hat| {float(np.linalg.norm(out.F_hat)):.2f} m/s^2"
             rate = s["telemetry_rate_hz"]
-            cost = s["step_cost_us"]
+            cost = s.get("step_cost_us")
             parts.append(f"{head} | {state}{fpart} | telemetry {'-' if rate is None else f'{rate:.1f}'} Hz"
-                         f" | estimator {'-' if cost is None else cost['mean']} us, skipped {v.skipped}")
+                         f" | estimator {'-' if cost is None else cost['mean']} us")
         frames = (f"frames gcs>veh {link.get('frames_gcs_to_vehicle', 0)} veh>gcs "
                   f"{link.get('frames_vehicle_to_gcs', 0)} rewritten {link.get('setpoints_rewritten', 0)}")
         line = "mavguard: " + (" || ".join(parts) if parts else "no vehicle yet") + " | " + frames
@@ -70,7 +72,7 @@ class StatusStage:
         doc = {"frames_gcs_to_vehicle": link.get("frames_gcs_to_vehicle", 0),
                "frames_vehicle_to_gcs": link.get("frames_vehicle_to_gcs", 0),
                "telemetry_rate_hz": None if first is None else first["telemetry_rate_hz"],
-               "estimator_cost_us": None if first is None or first["step_cost_us"] is None
+               "estimator_cost_us": None if first is None or first.get("step_cost_us") is None
                else first["step_cost_us"]["mean"],
                "fail_open_events": g.counters["fail_open_events"],
                "setpoints_rewritten": link.get("setpoints_rewritten", 0),

@@ -21,21 +21,31 @@ few Hz the attitude lag can no longer be followed.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Optional
 
-from mavguard.protocol import request_data_stream, set_message_interval
+from mavguard.protocol.build import request_data_stream, set_message_interval
+from mavguard.protocol.messages import Attitude, LocalPositionNed
 
+from .autopilot import AUTOPILOT_ARDUPILOT
 from .guard import VEHICLE
-from .vehicle import AUTOPILOT_ARDUPILOT, VehicleState
+from .vehicle import VehicleState
 
 __all__ = ["TelemetryStage", "MSG_LOCAL_POSITION_NED", "MSG_ATTITUDE"]
 
-MSG_LOCAL_POSITION_NED = 32
-MSG_ATTITUDE = 30
+MSG_LOCAL_POSITION_NED = LocalPositionNed.MSG_ID
+MSG_ATTITUDE = Attitude.MSG_ID
 STREAM_POSITION = 6
 STREAM_EXTRA1 = 10
 MAV_RESULT_ACCEPTED = 0
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
+
+
+@dataclass
+class _Requests:
+    at: Optional[float] = None  # guard clock of the last request (None: ask at the next chance)
+    count: int = 0
+    warned_at: float = -1e9
 
 
 class TelemetryStage:
@@ -50,9 +60,22 @@ class TelemetryStage:
         self.settle = settle
         self.warn_interval = warn_interval
         self.guard = None
+        self._req: dict[int, _Requests] = {}
 
     def attach(self, guard) -> None:
         self.guard = guard
+
+    def _state(self, v: VehicleState) -> _Requests:
+        r = self._req.get(v.sysid)
+        if r is None:
+            r = self._req[v.sysid] = _Requests()
+        return r
+
+    def reboot(self, v: VehicleState) -> None:
+        self._state(v).at = None  # a rebooted autopilot forgot the rates: ask again
+
+    def describe(self, v: VehicleState, doc: dict) -> None:
+        doc["rate_requests"] = self._state(v).count
 
     def messages(self) -> list[int]:
         return [MSG_LOCAL_POSITION_NED] + ([MSG_ATTITUDE] if self.use_attitude else [])
@@ -71,14 +94,16 @@ class TelemetryStage:
             for mid in self.messages():
                 g.send(VEHICLE, set_message_interval(v.sysid, comp, mid, iv))
             how = f"SET_MESSAGE_INTERVAL {self.messages()} every {iv} us"
-        v.requested_at = now
-        v.requests += 1
+        st = self._state(v)
+        st.at = now
+        st.count += 1
         g.log({"event": "rate_request", "sysid": v.sysid, "autopilot": v.name, "why": why, "how": how,
-               "requests": v.requests})
+               "requests": st.count})
 
     def heartbeat(self, v: VehicleState, msg, wall: float) -> None:
-        if self.request and v.requested_at is None:
-            self._ask(v, wall, "first heartbeat" if v.requests == 0 else "after reboot")
+        st = self._state(v)
+        if self.request and st.at is None:
+            self._ask(v, wall, "first heartbeat" if st.count == 0 else "after reboot")
 
     def command_ack(self, v: VehicleState, msg, wall: float) -> None:
         if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != MAV_RESULT_ACCEPTED:
@@ -98,20 +123,21 @@ class TelemetryStage:
         for v in list(g.vehicles.values()):
             if v.autopilot is None:
                 continue
-            if v.requested_at is None:
+            st = self._state(v)
+            if st.at is None:
                 if self.request:
                     self._ask(v, now, "no request yet")
                 continue
             r = self.measured(v)
-            since = now - v.requested_at
+            since = now - st.at
             if since < self.settle:
                 continue
             low = r is None or r < 0.9 * self.rate
             if self.request and low and since >= self.retry_interval:
                 self._ask(v, now, "no telemetry" if r is None else f"rate {r:.1f} Hz")
             if r is not None and r < self.warn_fraction * self.rate:
-                if now - v.rate_warned_at >= self.warn_interval:
-                    v.rate_warned_at = now
+                if now - st.warned_at >= self.warn_interval:
+                    st.warned_at = now
                     g.event("rate_low", f"mavguard: telemetry {r:.0f} Hz < {self.warn_fraction * self.rate:.0f}"
                             f" Hz: detection unreliable", "warning", v, statustext=True, rate_hz=r,
                             target_hz=self.rate)

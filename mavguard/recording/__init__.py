@@ -14,9 +14,7 @@ Readers yield every good record and then raise an error saying at which byte the
 file broke; see ``docs/recording.md``.
 """
 
-from .decoder import JsonDecoderFactory, MavlinkDecoderFactory, MavlinkFrameDecoder, load_dialect
 from .errors import McapReadError, RecordingError, Salvage, TlogError
-from .mcap_io import McapRecorder, iter_mcap_frames, iter_mcap_messages, iter_mcap_records
 from .schemas import (
     DEFAULT_DIALECT,
     FRAME_SCHEMA_ENCODING,
@@ -31,6 +29,24 @@ from .schemas import (
     Direction,
 )
 from .tlog import MAVPROXY_LINK_OUT, TLOG_TIME_MAX_US, TlogGap, TlogReader, TlogWriter, iter_tlog
+
+# The MCAP half loads the mcap library (and zstandard, lz4): only when a name of it is
+# asked for, so that a program reading tlogs (and every ``mavguard`` start) does not pay it.
+_LAZY = {"JsonDecoderFactory": "decoder", "MavlinkDecoderFactory": "decoder", "MavlinkFrameDecoder": "decoder",
+         "load_dialect": "decoder", "McapRecorder": "mcap_io", "iter_mcap_frames": "mcap_io",
+         "iter_mcap_messages": "mcap_io", "iter_mcap_records": "mcap_io"}
+
+
+def __getattr__(name: str):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = [
     "JsonDecoderFactory", "MavlinkDecoderFactory", "MavlinkFrameDecoder", "load_dialect",

@@ -58,6 +58,7 @@ from .errors import TlogError
 
 __all__ = [
     "TLOG_TIME_MAX_US",
+    "check_record",
     "MAVPROXY_LINK_OUT",
     "TlogWriter",
     "TlogReader",
@@ -288,7 +289,7 @@ class _Source:
         return self.base + self.pos
 
 
-def _check_record(buf: bytes, p: int, avail: int, max_t: int):
+def check_record(buf: bytes, p: int, avail: int, max_t: int):
     """Examine the record at ``buf[p]``: ``(t_us, end, None)`` or ``(None, None, reason)``.
 
     The caller guarantees ``avail`` bytes from ``p`` and that ``avail`` covers a
@@ -341,7 +342,7 @@ def _resync(src: _Source, last_t: Optional[int], max_t: int) -> bool:
         src.pos = q
         avail = src.ensure(_MAX_RECORD)
         buf, q = src.buf, src.pos
-        t, end, _ = _check_record(buf, q, avail, max_t)
+        t, end, _ = check_record(buf, q, avail, max_t)
         if t is not None and (last_t is None or abs(t - last_t) <= _RESYNC_WINDOW_US):
             if split(buf[q + 8 : end])[0].crc_status is CrcStatus.OK:
                 return True
@@ -373,7 +374,7 @@ def _read_file(f, path, resync, gaps, max_t, progress: _Progress) -> Iterator[tu
         if avail == 0:
             return
         buf, p = src.buf, src.pos
-        t, end, reason = _check_record(buf, p, avail, max_t)
+        t, end, reason = check_record(buf, p, avail, max_t)
         if t is None:
             start = src.offset
             truncated = reason.startswith("truncated") and src.eof

@@ -13,7 +13,7 @@ from ..estimation.detector import Detector
 from ..options import UserError, guard_config, guard_gains, write_json
 from .analysis import TruthError, read_attacker_log, truth_at
 from .run import replay
-from .source import ReplayError, _mcap_metadata, detect_format
+from .source import ReplayError, detect_format, mcap_metadata
 
 EXIT_BROKEN = 1
 
@@ -80,7 +80,7 @@ def run_cli(args) -> int:
     note = ""
     cfg = None
     if args.config is None and fmt == "mcap":
-        meta = _mcap_metadata(path).get("mavguard", {})
+        meta = mcap_metadata(path).get("mavguard", {})
         if meta.get("config_toml"):
             try:
                 cfg = GuardConfig.from_dict(json.loads(meta["config_toml"]), meta.get("config"))

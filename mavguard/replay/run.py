@@ -1,40 +1,32 @@
 """``mavguard replay``: a recorded flight through the daemon's own guard, offline.
 
-The entries of the file (``source.py``) go through ``proxy.guard.Guard`` with the
+The events of the file (``source.py``) go through ``proxy.guard.Guard`` with the
 daemon's detect stage, on a clock that is the file's own receive times, so every
 decision the live guard made about a sample -- which vehicle, which reference
 (type_mask, hold between messages, stale after ``ref_timeout``), which ATTITUDE,
 pause while the vehicle is not tracking setpoints, restart on a reboot -- is made
 again by the same code.  The engine calls it would have made are collected and run
-with ``Engine.run`` (the same results as stepping, faster): the same flags at the
+with ``Engine.run_log`` (the same results as stepping, faster): the same flags at the
 same vehicle timestamps and the same F_hat to round-off, given the same
 configuration and mode (an MCAP recording carries both).
-
-The pass through the guard costs ~20 us a record; ``fast.extract`` makes the same
-engine calls from the file's bytes at a fraction of that and is tried first: when
-the file holds something it does not model it says so (``NotFast``) and the guard
-pass runs (``replay(..., exact=True)`` asks for the guard pass directly).  Both give
-an ``Extraction``: per vehicle the calls as a ``CallLog`` and the report's counters.
 """
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
+from itertools import islice
 from typing import Callable, Optional
 
 import numpy as np
 
 from ..estimation.calllog import RESTART, CallLog
 from ..estimation.engine import FORWARDED, Engine
-from ..protocol import decode, parse_frame
-from ..protocol.errors import ProtocolError
-from ..proxy.detect import DetectStage
+from ..proxy.detect import DetectStage, Estimators
 from ..proxy.guard import Guard, GuardOptions
-from ..proxy.vehicle import interpret_setpoint
 from .analysis import Track
-from .fast import Extraction, NotFast, VehicleCalls, extract
-from .source import GUARD_SP, SourceInfo, entries
+from .source import SourceInfo, events
 
 _ZERO = np.zeros(3)
 
@@ -72,13 +64,6 @@ class _Collect:
         self.calls.append((FORWARDED, ref, t))
 
 
-def _tell(v, sp, wall: float) -> None:
-    """What the live compensate stage does after a refresh: the engine hears what was sent."""
-    ref, _ = interpret_setpoint(sp, v.autopilot)
-    if ref is not None and v.engine is not None and hasattr(v.engine, "forwarded"):
-        v.engine.forwarded(ref, v.clock.now(wall))
-
-
 class _Events:
     """Keeps the guard's events (pauses, reboots, unusable references) for the report."""
 
@@ -102,84 +87,91 @@ class VehicleReplay:
 
 
 @dataclass
+class VehicleCalls:
+    """One vehicle's engine calls and what the report says about it."""
+
+    sysid: int
+    autopilot: str
+    log: CallLog
+    counters: dict  # telemetry_samples, estimated, ... (VehicleReplay.counters)
+    pauses: dict = field(default_factory=dict)  # reason -> count ("estimator_paused")
+    ref_problems: dict = field(default_factory=dict)  # reason -> count ("reference_unusable")
+
+
+@dataclass
 class Replay:
     info: SourceInfo
     vehicles: dict  # sysid -> VehicleReplay
     events: list
     wall_s: float
     mode: str
-    other_systems: dict  # sysid -> what it was (GCS, companion...) from HEARTBEATs
-    guard_pass: Optional[str] = None  # why the calls came from the guard pass (None: fast.extract)
 
 
 def _options() -> GuardOptions:
-    """The guard's options in a replay (both passes read attitude_wait and ref_timeout here)."""
+    """The guard's options in a replay."""
     return GuardOptions(mode="monitor", request_rates=False, status_interval=0.0)
 
 
 def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str] = None,
-           use_attitude: bool = True, progress: Optional[Callable[[int], None]] = None,
-           exact: bool = False) -> Replay:
-    """Run the file's entries through the guard and the engine.
+           use_attitude: bool = True, progress: Optional[Callable[[int], None]] = None) -> Replay:
+    """Run the file's events through the guard and the engine.
 
     ``engine_config(mode)`` gives the EngineConfig for "monitor" or "compensate";
     ``mode`` None: compensate when the file holds rewritten setpoints (the live guard
-    compensated), else what the recording's metadata says, else monitor.  The engine
-    calls come from ``fast.extract`` unless it declines or ``exact`` asks for the
-    pass through the guard (``guard_pass``); both give the same calls.
+    compensated), else what the recording's metadata says, else monitor.
     """
     t0 = time.perf_counter()
-    ext, why = None, "exact pass requested"
-    if not exact:
-        try:
-            ext = extract(path, use_attitude, progress, _options())
-        except NotFast as exc:
-            why = exc.reason
-    if ext is None:
-        ext = guard_pass(path, use_attitude, progress)
-    info = ext.info
+    info, calls, evs = guard_pass(path, use_attitude, progress)
     run_mode = mode
     if run_mode is None:
         live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
         run_mode = ("compensate" if info.rewritten else
                     live if live in ("monitor", "compensate") else "monitor")
     vehicles = {}
-    for sysid, vc in ext.vehicles.items():
+    for sysid, vc in calls.items():
         track, us = _run_engine_log(vc.log, engine_config(run_mode), sysid)
         vehicles[sysid] = VehicleReplay(sysid, vc.autopilot, track, vc.counters, vc.pauses, vc.ref_problems,
                                         run_mode, us)
-    return Replay(info, vehicles, ext.events, time.perf_counter() - t0, run_mode, {},
-                  None if ext.fast else why)
+    return Replay(info, vehicles, evs, time.perf_counter() - t0, run_mode)
 
 
 def guard_pass(path: str, use_attitude: bool = True,
-               progress: Optional[Callable[[int], None]] = None) -> Extraction:
-    """The file's entries through the guard and the detect stage, the engine calls collected."""
-    info, stream = entries(path, progress)
-    detect = DetectStage(_Collect, "monitor")
+               progress: Optional[Callable[[int], None]] = None) -> tuple[SourceInfo, dict, list]:
+    """The file's events through the guard and the detect stage, the engine calls collected:
+    (what reading found, sysid -> VehicleCalls, the guard's events)."""
+    info, stream = events(path, progress)
+    calls, evs = guard_calls(stream, use_attitude)
+    return info, calls, evs
+
+
+def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
+    """Guard events (in arrival order) through the guard and the detect stage: the engine
+    calls it made per vehicle (sysid -> VehicleCalls) and the guard's events."""
+    estimators = Estimators(_Collect, "monitor")
     ev = _Events()
-    now = [0.0]
-    guard = Guard(_options(), [detect, ev], clock=lambda: now[0], log=lambda line: None,
+    # on the events' clock: every deadline (a sample waiting for its ATTITUDE) is met
+    # before the first event received after it, as live, whatever the batch
+    guard = Guard(_options(), [DetectStage(estimators), ev], clock=None, log=lambda line: None,
                   use_attitude=use_attitude)
-    batch = []
-    for entry in stream:
-        wall = entry[2]
-        deadline = guard.next_deadline()
-        if deadline is not None and deadline <= wall:
-            now[0] = deadline
-            guard.idle(deadline)
-        now[0] = wall
-        if entry[0] == GUARD_SP:
-            _guard_setpoint(guard, entry[3], wall)
-            continue
-        batch.append(entry)
-        guard.process(batch)
-        batch.clear()
+    process = guard.process
+    # the pass makes a few hundred thousand short-lived, acyclic records: the cyclic
+    # collector would walk them again and again (half the pass's time) for nothing
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        while True:
+            batch = list(islice(stream, 4096))
+            if not batch:
+                break
+            process(batch)
+    finally:
+        if collecting:
+            gc.enable()
     guard.done()
     vehicles = {}
     for sysid, v in guard.vehicles.items():
-        eng = v.engine
-        calls = eng.calls if isinstance(eng, _Collect) else []
+        est = estimators.get(sysid)
+        calls = est.engine.calls if est is not None else []
         if v.autopilot is None and not calls:
             continue
         pauses, probs = {}, {}
@@ -193,21 +185,10 @@ def guard_pass(path: str, use_attitude: bool = True,
         vehicles[sysid] = VehicleCalls(sysid, v.name, CallLog.from_calls(calls), {
             "telemetry_samples": v.samples,
             "estimated": sum(1 for c in calls if c is not None and c[0] is not FORWARDED),
-            "skipped": v.skipped, "out_of_order": v.out_of_order, "reboots": v.reboots,
+            "out_of_order": v.out_of_order, "reboots": v.reboots,
             "setpoints": v.setpoints, "setpoints_unusable": v.setpoints_unusable,
             "mode_last": v.mode, "armed_last": v.armed}, pauses, probs)
-    return Extraction(info, vehicles, ev.events, fast=False)
-
-
-def _guard_setpoint(guard, raw: bytes, wall: float) -> None:
-    """A correction the live guard sent on its own: in force at the vehicle from then on."""
-    try:
-        sp = decode(parse_frame(raw))
-    except ProtocolError:
-        return
-    v = guard.target(sp.target_system) if sp is not None else None
-    if v is not None:
-        _tell(v, sp, wall)
+    return vehicles, ev.events
 
 
 def _run_engine_log(log: CallLog, cfg, sysid: int) -> tuple[Optional[Track], float]:

@@ -1,10 +1,11 @@
-"""Read a recorded flight (tlog or MCAP) back as the guard's entry stream.
+"""Read a recorded flight (tlog or MCAP) back as the guard's typed events.
 
-The daemon's forwarding loop hands the guard *entries*: what came from the GCS
-(with the rewritten form of any setpoint it replaced) and what came from the
-vehicle, in arrival order, each stamped with the time it arrived.  A replay builds
-the same entries from a file, so the guard's own code (``proxy.guard.Guard``)
-interprets them exactly as it did live.
+The daemon's forwarding loop hands the guard typed events (``proxy/events.py``):
+what came from the GCS (with the rewritten form of any setpoint it replaced) and
+what came from the vehicle, in arrival order, each stamped with the time it
+arrived.  A replay builds the same events from a file, so the guard's own code
+(``proxy.guard.Guard``) makes every decision about them exactly as it did live.  This
+module only reads: it decides nothing the guard decides.
 
 tlog (MAVProxy / QGroundControl / mavguard): one record per frame; the two low bits
 of the timestamp are the link (MAVProxy's convention, which mavguard's recorder
@@ -19,9 +20,16 @@ message id and sender, not by the link: a setpoint on link 3 from (255, 191), th
 guard's identity, is the guard's refresh, so a GCS that uses compid 191 itself would
 be misread.
 
+The whole tlog is read into memory and indexed at once (``protocol.batch``): the
+records chained by their lengths, every frame checked as ``split`` checks it, the
+file ending where ``TlogReader`` would stop (with its reason), and only the frames of
+the ids the guard reads (``Guard.VEHICLE_INTEREST``, setpoints) decoded, into events
+that carry their messages; the others are counted.
+
 MCAP (mavguard's ``--record``): frames by channel, read in the order they were
 written (the order the guard handled them); a ``/mavlink/forwarded_to_vehicle`` frame
-carries the MCAP sequence of the GCS frame it replaced.
+carries the MCAP sequence of the GCS frame it replaced.  Its events carry the frames
+and the guard decodes them, as live.
 """
 
 from __future__ import annotations
@@ -30,15 +38,21 @@ import os
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Optional
 
-from ..protocol import Frame, split
+import numpy as np
+
+from ..protocol.batch import PAD, FrameArray
+from ..protocol.errors import ProtocolError
+from ..protocol.frames import Frame, parse_frame, split
+from ..protocol.messages import DECODERS, SetPositionTargetLocalNed, decode
 from ..proxy.clock import seconds
-from ..proxy.guard import GCS, VEHICLE
+from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram
+from ..proxy.guard import VEHICLE_INTEREST
+from ..recording.tlog import TLOG_TIME_MAX_US, check_record
+
+__all__ = ["ReplayError", "SourceInfo", "detect_format", "events", "mcap_metadata", "GUARD_IDENTITY"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-SETPOINT = 84
-#: an entry kind of the replay only: a setpoint the guard itself sent to the vehicle
-#: (a correction refresh); (GUARD_SP, t_ns, wall, frame)
-GUARD_SP = 2
+SETPOINT = SetPositionTargetLocalNed.MSG_ID
 #: who the guard is on the vehicle link (GuardOptions' defaults: the recording's own
 #: identity when the MCAP metadata names it)
 GUARD_IDENTITY = (255, 191)
@@ -97,8 +111,8 @@ def _items(info: SourceInfo, raw: bytes) -> list:
     return items
 
 
-def entries(path: str, progress: Optional[Callable[[int], None]] = None) -> tuple[SourceInfo, Iterator]:
-    """(info, iterator of guard entries).  ``info`` fills in as the iterator runs; a
+def events(path: str, progress: Optional[Callable[[int], None]] = None) -> tuple[SourceInfo, Iterator]:
+    """(info, iterator of guard events).  ``info`` fills in as the iterator runs; a
     broken file ends the iterator after its last good record and sets ``info.error``."""
     fmt = detect_format(path)
     info = SourceInfo(os.fspath(path), fmt, os.path.getsize(path))
@@ -112,48 +126,132 @@ def _stamp(info: SourceInfo, wall: float) -> None:
     info.wall_end = wall
 
 
-def _tlog(info: SourceInfo, progress) -> Iterator:
-    from ..recording import TlogReader
+# -- tlog -----------------------------------------------------------------------------
 
-    reader = TlogReader(info.path)
-    held = None  # a link-1 setpoint waiting for its forwarded form
-    n = 0
-    for t_us, raw in reader:
-        n += 1
-        info.records += 1
-        link = t_us & 3
-        info.links[link] = info.links.get(link, 0) + 1
-        wall = seconds(t_us & ~3)  # the guard's clock reading (proxy/clock.py)
-        _stamp(info, wall)
-        if progress is not None and n % 4096 == 0:
-            progress(reader.offset)
-        msgid = _msgid(raw)
-        if held is not None:
-            h_wall, h_raw, h_items = held
-            held = None
-            if link == 3 and msgid == SETPOINT and _same_frame(h_raw, raw):
-                info.rewritten += 1
-                yield (GCS, int(h_wall * 1e9), h_wall, h_items, {h_items[0]: raw})
-                continue
-            yield (GCS, int(h_wall * 1e9), h_wall, h_items, None)
-        items = _items(info, raw)
-        if msgid == SETPOINT:
-            if link == 1 and len(items) == 1 and type(items[0]) is Frame:
-                held = (wall, raw, items)
-                continue
-            if link == 3 and _sender(raw) == GUARD_IDENTITY:
-                yield (GUARD_SP, int(wall * 1e9), wall, raw)
-                continue
-            yield (GCS, int(wall * 1e9), wall, items, None)
+def _tlog_index(info: SourceInfo) -> tuple[FrameArray, np.ndarray]:
+    """The file's frames and their timestamps, up to where ``TlogReader`` stops."""
+    n = info.size
+    buf = bytearray(n + PAD)
+    with open(info.path, "rb") as f:
+        got = f.readinto(memoryview(buf)[:n])
+    if got != n:
+        raise ReplayError(f"{info.path}: the file changed while it was read")
+    # the records, as far as their lengths chain (the frames are checked below)
+    starts = []
+    app = starts.append
+    p = 0
+    lim = n - 11  # a record's length needs its first 11 bytes
+    while p <= lim:
+        m = buf[p + 8]
+        if m == 0xFD:
+            q = p + (33 if buf[p + 10] & 1 else 20) + buf[p + 9]  # signed: 13 more bytes
+        elif m == 0xFE:
+            q = p + 16 + buf[p + 9]
         else:
-            yield (VEHICLE, int(wall * 1e9), wall, items)
-    if held is not None:
-        yield (GCS, int(held[0] * 1e9), held[0], held[2], None)
-    if reader.error is not None:
-        info.error = reader.error.reason
-        info.error_offset = reader.error.offset
+            break
+        if q > n:
+            break
+        app(p)
+        p = q
+    S = np.array(starts, dtype=np.int64)
+    fr = FrameArray(buf, S + 8)
+    B = fr.B
+    ts = np.zeros(S.size, np.uint64)
+    for k in range(8):
+        ts = ts << np.uint64(8) | B[S + k].astype(np.uint64)
+    good = (ts <= np.uint64(TLOG_TIME_MAX_US)) & fr.valid(np.arange(S.size))
+    bad = np.flatnonzero(~good)
+    R = int(bad[0]) if bad.size else S.size
+    stop = int(S[R]) if R < S.size else p
+    if stop < n:  # where the reader stops, and why (in its own words)
+        t, _, reason = check_record(bytes(buf[stop:n]), 0, n - stop, TLOG_TIME_MAX_US)
+        if t is not None:  # the reader would read on: the index missed a rule
+            raise AssertionError(f"tlog record at {stop}: the reader reads it, the index did not")
+        info.error, info.error_offset = reason, stop
+    fr.take(R)
+    return fr, ts[:R]
+
+
+def _tlog(info: SourceInfo, progress) -> Iterator:
+    fr, ts = _tlog_index(info)
+    R = len(fr)
+    link = (ts & np.uint64(3)).astype(np.int64)
+    wall = seconds((ts & ~np.uint64(3)).astype(np.float64))  # the guard's clock reading (proxy/clock.py)
+    info.records = R
+    if R:
+        info.wall_start, info.wall_end = float(wall[0]), float(wall[-1])
+        ls, first, cnt = np.unique(link, return_index=True, return_counts=True)
+        info.links = {int(ls[i]): int(cnt[i]) for i in np.argsort(first)}
+    # a link-1 setpoint (the GCS's original) with its forwarded form right after it on link 3
+    sp = fr.msgid == SETPOINT
+    same = np.zeros(R, bool)
+    if R > 1:
+        a = np.arange(R - 1)
+        same[:-1] = ((link[:-1] == 1) & sp[:-1] & (link[1:] == 3) & sp[1:]
+                     & (fr.B[fr.off[a]] == fr.B[fr.off[a + 1]]) & (fr.seq[a] == fr.seq[a + 1])
+                     & (fr.sysid[a] == fr.sysid[a + 1]) & (fr.compid[a] == fr.compid[a + 1]))
+    consumed = np.zeros(R, bool)
+    consumed[1:] = same[:-1]
+    keep = ~consumed
+    info.rewritten = int(same.sum())
+    info.frames_v2 = int((fr.v2 & keep).sum())
+    info.frames_v1 = int(keep.sum()) - info.frames_v2
+    info.signed = int((fr.signed & keep).sum())
+    guard_sp = sp & (link == 3) & (fr.sysid == GUARD_IDENTITY[0]) & (fr.compid == GUARD_IDENTITY[1])
+    wanted = np.isin(fr.msgid, np.array(sorted(VEHICLE_INTEREST))) & ~sp
+    take = np.flatnonzero((wanted | sp) & keep)
+    # decode what the guard reads, one message class at a time; then the events in file order
+    msgs = np.empty(R, object)
+    for mid in np.unique(fr.msgid[take]).tolist():
+        sel = take[fr.msgid[take] == mid]
+        msgs[sel] = fr.decode(sel, DECODERS[mid])
+    repl = np.flatnonzero(same) + 1  # the forwarded forms: (their bytes, decoded) by original
+    sent = dict(zip((repl - 1).tolist(), zip([fr.frame(k) for k in repl.tolist()],
+                                             fr.decode(repl, SetPositionTargetLocalNed))))
+    kind = np.where(sp, np.where(guard_sp, 2, 0), 1)[take].tolist()
+    T = wall[take].tolist()
+    signed = fr.signed[take].tolist()
+    mid_l, sys_l, comp_l = fr.msgid[take].tolist(), fr.sysid[take].tolist(), fr.compid[take].tolist()
+    M = msgs[take].tolist()
+    K = take.tolist()
+    step = 4096
+    for j in range(len(K)):
+        w = T[j]
+        kd = kind[j]
+        if kd == 1:
+            yield VehicleDatagram(w, int(w * 1e9), None, [Telemetry(mid_l[j], sys_l[j], comp_l[j], M[j])])
+        elif kd == 0:
+            fw = sent.get(K[j])
+            s = Setpoint(None, M[j], signed[j]) if fw is None else Setpoint(None, M[j], signed[j], *fw)
+            yield GcsDatagram(w, int(w * 1e9), None, [s])
+        else:
+            yield GuardSetpoint(w, int(w * 1e9), M[j])
+        if progress is not None and j % step == 0:
+            progress(int(fr.off[K[j]]))
     if progress is not None:
         progress(info.size)
+
+
+# -- MCAP ------------------------------------------------------------------------------
+
+def _items(info: SourceInfo, raw: bytes) -> list:
+    items = split(raw)
+    for it in items:
+        if type(it) is Frame:
+            if it.version == 1:
+                info.frames_v1 += 1
+            else:
+                info.frames_v2 += 1
+            if it.signed:
+                info.signed += 1
+        else:
+            info.garbage += 1
+    return items
+
+
+def _gcs(wall: float, t_ns: int, items: list, new: Optional[bytes] = None) -> GcsDatagram:
+    sps = [Setpoint(it, new=new) for it in items if type(it) is Frame and it.msgid == SETPOINT]
+    return GcsDatagram(wall, t_ns, items, sps)
 
 
 def _mcap(info: SourceInfo, progress) -> Iterator:
@@ -161,17 +259,16 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
     from ..recording import McapReadError
     from ..recording.mcap_io import iter_mcap_messages
 
-    info.metadata = _mcap_metadata(info.path)
-    pending: dict[int, tuple] = {}  # MCAP sequence of a GCS setpoint -> its entry, until its forward
+    info.metadata = mcap_metadata(info.path)
+    pending: dict[int, list] = {}  # MCAP sequence of a GCS setpoint -> [wall, t_ns, items, new]
     order: list[int] = []
     n = 0
 
     def flush(upto=None):
         while order and (upto is None or len(order) > upto):
-            seq = order.pop(0)
-            e = pending.pop(seq, None)
+            e = pending.pop(order.pop(0), None)
             if e is not None:
-                yield e
+                yield _gcs(*e)
 
     try:
         for channel, msg in iter_mcap_messages(info.path, file_order=True):
@@ -189,27 +286,30 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                 e = pending.get(msg.sequence)
                 if e is not None:
                     info.rewritten += 1
-                    pending[msg.sequence] = e[:4] + ({e[3][0]: raw},)
+                    e[3] = raw
                 continue
             if topic == "/mavlink/gcs_to_vehicle":
                 items = _items(info, raw)
                 if _msgid(raw) == SETPOINT:
                     # hold it for its forwarded form (which follows it in log time)
                     yield from flush(upto=8)
-                    pending[msg.sequence] = (GCS, msg.log_time, wall, items, None)
+                    pending[msg.sequence] = [wall, msg.log_time, items, None]
                     order.append(msg.sequence)
                 else:
                     yield from flush()
-                    yield (GCS, msg.log_time, wall, items, None)
+                    yield _gcs(wall, msg.log_time, items)
                 continue
             if topic == "/mavlink/guard_to_vehicle":
                 if _msgid(raw) == SETPOINT:
                     yield from flush()
-                    yield (GUARD_SP, msg.log_time, wall, raw)
+                    try:
+                        yield GuardSetpoint(wall, msg.log_time, decode(parse_frame(raw)))
+                    except ProtocolError:  # not a frame: the live guard sent none such
+                        pass
                 continue
             if topic == "/mavlink/vehicle_to_gcs":
                 yield from flush()
-                yield (VEHICLE, msg.log_time, wall, _items(info, raw))
+                yield VehicleDatagram(wall, msg.log_time, _items(info, raw))
     except McapReadError as exc:
         info.error = exc.reason
         info.error_offset = exc.offset
@@ -218,7 +318,7 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
         progress(info.size)
 
 
-def _mcap_metadata(path: str) -> dict:
+def mcap_metadata(path: str) -> dict:
     """The recorder's metadata records (best effort: a file without a summary has none)."""
     try:
         from mcap.reader import make_reader  # slow to import, only an MCAP replay needs it
@@ -238,20 +338,3 @@ def _msgid(raw: bytes) -> Optional[int]:
     if len(raw) >= 6 and raw[0] == 0xFE:
         return raw[5]
     return None
-
-
-def _sender(raw: bytes) -> tuple:
-    if raw[0] == 0xFD and len(raw) >= 7:
-        return raw[5], raw[6]
-    if raw[0] == 0xFE and len(raw) >= 5:
-        return raw[3], raw[4]
-    return (None, None)
-
-
-def _same_frame(a: bytes, b: bytes) -> bool:
-    """Same sender, sequence and message: a setpoint and its rewritten form."""
-    if not a or not b or a[0] != b[0]:
-        return False
-    if a[0] == 0xFD:
-        return a[4:7] == b[4:7]  # seq, sysid, compid
-    return a[2:5] == b[2:5]

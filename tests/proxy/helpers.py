@@ -6,8 +6,8 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from mavguard.protocol import split
-from mavguard.proxy.guard import GCS, VEHICLE, Guard, GuardOptions
+from mavguard.proxy.events import gcs_datagram, vehicle_datagram
+from mavguard.proxy.guard import Guard, GuardOptions
 
 PX4_OFFBOARD = (6 << 16)
 PX4_HOLD = (4 << 16) | (3 << 24)
@@ -50,7 +50,7 @@ class Clock:
 
 
 class Harness:
-    """A ``Guard`` with stages, fed entries as the forwarding loop would, no sockets."""
+    """A ``Guard`` with stages, fed events as the forwarding loop would, no sockets."""
 
     def __init__(self, stages, clock=None, recording=False, **opts):
         self.clock = clock or Clock()
@@ -61,16 +61,13 @@ class Harness:
     def from_vehicle(self, *frames, wall=None):
         wall = self.clock() if wall is None else wall
         for f in frames:
-            self.guard.process([(VEHICLE, time.time_ns(), wall, split(f))])
+            self.guard.process([vehicle_datagram(f, wall, time.time_ns())])
 
     def from_gcs(self, frame, replaced=None, wall=None):
         wall = self.clock() if wall is None else wall
-        items = split(frame)
-        repl = None
-        if replaced is not None:
-            repl = {items[0]: replaced}
-        self.guard.process([(GCS, time.time_ns(), wall, items, repl)])
-        return items
+        dg = gcs_datagram(frame, wall, time.time_ns(), None if replaced is None else {0: replaced})
+        self.guard.process([dg])
+        return dg.items
 
     def outbox(self):
         out = list(self.guard.outbox)

@@ -9,7 +9,8 @@ from mavguard.estimation.engine import Output
 from mavguard.protocol import Frame, decode, mavlink_timestamp, sign_frame, signature_valid, split
 from mavguard.proxy.alert import AlertStage, flag_severity
 from mavguard.proxy.compensate import CompensateStage
-from mavguard.proxy.detect import DetectStage
+from mavguard.proxy.detect import DetectStage, Estimators
+from mavguard.proxy.events import Setpoint, vehicle_datagram
 from mavguard.proxy.guard import GCS, VEHICLE
 from mavguard.proxy.telemetry import TelemetryStage
 
@@ -74,10 +75,29 @@ def make(mode="compensate", schedule=(), fail_at=None, stages=(), **opts):
         engines.append(e)
         return e
 
-    detect = DetectStage(factory, mode)
-    comp = CompensateStage(mode == "compensate", opts.get("signing_key"), refresh=opts.pop("refresh", True))
-    h = Harness([detect, comp, TelemetryStage(50.0), AlertStage(), *stages], mode=mode, **opts)
+    est = Estimators(factory, mode)
+    comp = CompensateStage(est, mode == "compensate", opts.get("signing_key"), refresh=opts.pop("refresh", True))
+    telemetry = TelemetryStage(50.0)
+    h = Harness([DetectStage(est), comp, telemetry, AlertStage(est), *stages], mode=mode, **opts)
+    h.estimators, h.telemetry = est, telemetry
     return h, comp, engines
+
+
+class _View:
+    """One vehicle as the tests read it: the guard's state and the stages' (estimator, requests)."""
+
+    def __init__(self, h, sysid):
+        self._v, self._e, self._h = h.guard.vehicles[sysid], h.estimators.get(sysid), h
+
+    def __getattr__(self, name):
+        if name == "requests":
+            return self._h.telemetry._state(self._v).count
+        if name == "engine_mode":
+            return self._h.estimators.get(self._v.sysid).mode
+        est = self._h.estimators.get(self._v.sysid)
+        if hasattr(est, name):
+            return getattr(est, name)
+        return getattr(self._v, name)
 
 
 def fly(h, t0, t1, dt=0.02, wall_step=0.02, sp_every=1, p=(0.75, 0.0, -1.0), with_setpoint=True):
@@ -119,7 +139,7 @@ def test_low_rate_is_requested_again_and_warned_about():
         h.clock.t += 0.1
         h.from_vehicle(attitude(0.1 * k), lpn(0.1 * k))
         h.guard.tick(h.clock.t)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.rate.rate() == pytest.approx(10.0)
     assert v.requests >= 2
     warn = h.events("rate_low")
@@ -147,7 +167,7 @@ def test_estimator_runs_only_while_the_vehicle_tracks_setpoints():
     h, _, engines = make("monitor")
     h.from_vehicle(heartbeat(custom_mode=PX4_HOLD))
     fly(h, 1.0, 1.5)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert not v.active and "not tracking setpoints" in v.pause_reason
     assert engines[0].calls == []
     h.from_vehicle(heartbeat(custom_mode=PX4_OFFBOARD))
@@ -167,11 +187,11 @@ def test_every_sample_of_a_batch_is_estimated_in_order():
     h.from_vehicle(heartbeat())
     h.from_gcs(setpoint())
     g = h.guard
-    entries = [(VEHICLE, time.time_ns(), h.clock(), split(lpn(1.0 + 0.02 * k))) for k in range(5)]
+    entries = [vehicle_datagram(lpn(1.0 + 0.02 * k), h.clock(), time.time_ns()) for k in range(5)]
     g.process(entries)
     g.idle(h.clock() + 1.0)  # the last one waits for its ATTITUDE until the deadline
     assert [c[0] for c in engines[0].calls] == [pytest.approx(1.0 + 0.02 * k) for k in range(5)]
-    assert g.vehicles[1].skipped == 0 and g.vehicles[1].samples == 5
+    assert g.vehicles[1].samples == 5 and h.estimators.get(1).steps == 5
 
 
 def test_attitude_of_the_same_time_is_awaited_then_extrapolated():
@@ -196,7 +216,7 @@ def test_after_a_reboot_the_estimator_waits_for_a_new_setpoint():
     h, _, engines = make("monitor")
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 2.0)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.active and len(engines[0].calls) > 0
     n = len(engines[0].calls)
     fly(h, 0.1, 0.5, with_setpoint=False)  # rebooted: the old setpoint is not the reference
@@ -210,7 +230,7 @@ def test_out_of_order_sample_is_dropped_not_a_reboot():
     h, _, engines = make("monitor")
     h.from_vehicle(heartbeat())
     h.from_vehicle(lpn(2.0), lpn(1.98))
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.out_of_order == 1 and v.reboots == 0
 
 
@@ -245,7 +265,7 @@ def test_no_verdict_during_the_warm_up_after_a_pause():
     h.from_vehicle(heartbeat())
     fly(h, 3.0, 3.9)  # restarted: warming up, nothing reported
     assert [e["flag"] for e in h.events("flag")] == [1]
-    assert h.guard.vehicles[1].started_t == pytest.approx(3.0)
+    assert h.estimators.get(1).started_t == pytest.approx(3.0)
 
 
 def test_severity_table():
@@ -257,7 +277,7 @@ def test_severity_table():
 
 def _rewrite(comp, h, frame_bytes):
     item = split(frame_bytes)[0]
-    return item, comp.transform(item, h.clock())
+    return item, comp.transform(Setpoint(item), h.clock())
 
 
 def test_setpoints_are_rewritten_while_compensating_keeping_header_and_crc():
@@ -318,7 +338,7 @@ def test_signed_setpoint_without_key_goes_unchanged_and_fails_open():
     fly(h, 1.0, 1.2)
     _, new = _rewrite(comp, h, _signed_setpoint())
     assert new is None
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.fail_open and "signing-key" in v.fail_open
     fly(h, 1.2, 1.3)
     assert _rewrite(comp, h, _signed_setpoint(6))[1] is None and v.fail_open  # stays open while signed
@@ -337,7 +357,7 @@ def test_signed_setpoint_is_resigned_with_the_key():
         h.clock.t += 0.02
         h.from_gcs(setpoint(t=t))
         h.from_vehicle(sign_frame(attitude(t), KEY, 0, ts + 1 + 2 * k), sign_frame(lpn(t), KEY, 0, ts + 2 + 2 * k))
-    assert h.guard.vehicles[1].steps == 10
+    assert h.estimators.get(1).steps == 10
     src = _signed_setpoint(9)
     _, new = _rewrite(comp, h, src)
     f = split(new)[0]
@@ -346,7 +366,7 @@ def test_signed_setpoint_is_resigned_with_the_key():
     forged = bytearray(src)
     forged[-1] ^= 0xFF
     _, new = _rewrite(comp, h, bytes(forged))
-    assert new is None and "does not verify" in h.guard.vehicles[1].fail_open
+    assert new is None and "does not verify" in h.estimators.get(1).fail_open
 
 
 def test_unsigned_telemetry_is_not_used_when_a_key_is_set():
@@ -361,7 +381,7 @@ def test_engine_error_fails_open_and_recovers():
     # (the fresh engine warms up from its start again: the schedule is absolute, so it compensates)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.12)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     engines[-1].fail_at = engines.fail_at = None  # the monitor engine that replaced it works
     assert _rewrite(comp, h, setpoint())[1] is None
     engines[-1].fail_at = None  # the monitor engine that replaced it works
@@ -374,14 +394,14 @@ def test_repeated_errors_switch_estimation_off_for_a_while():
     h, _, engines = make("monitor", fail_at=0.0)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.2)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.errors == 3 and v.disabled_until > h.clock()
     assert h.events("estimator_disabled")
 
 
 def _late(h, t, late):
     """A sample of vehicle time ``t`` that waited ``late`` wall s (the clock runs at real time)."""
-    h.guard.process([(VEHICLE, time.time_ns(), h.clock() - late, split(lpn(t)))])
+    h.guard.process([vehicle_datagram(lpn(t), h.clock() - late, time.time_ns())])
     h.guard.idle(h.clock() + 0.003)  # no ATTITUDE came: the loop hands it over at its deadline
 
 
@@ -389,7 +409,7 @@ def test_staying_behind_fails_open():
     h, comp, _ = make("compensate", schedule=[(1.0, 1, True)], max_behind=0.1)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.2)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     assert v.compensating
     t0 = h.clock()
     k = 0
@@ -407,7 +427,7 @@ def test_a_burst_of_late_samples_after_a_stall_does_not_fail_open():
     h, comp, _ = make("compensate", schedule=[(1.0, 1, True)], max_behind=0.1)
     h.from_vehicle(heartbeat())
     fly(h, 1.0, 1.2)
-    v = h.guard.vehicles[1]
+    v = _View(h, 1)
     for k in range(20):  # the process stalled 0.3 s: a burst of late samples, estimated at once ...
         h.clock.t += 0.0003
         _late(h, 1.2 + 0.02 * k, 0.3)

@@ -6,16 +6,14 @@ import numpy as np
 import pytest
 
 from mavguard.protocol import SetPositionTargetLocalNed
-from mavguard.proxy.vehicle import (
+from mavguard.proxy.autopilot import (
     AUTOPILOT_ARDUPILOT,
     AUTOPILOT_PX4,
-    AttitudeSample,
-    RateMeter,
-    VehicleClock,
     following_setpoints,
     interpret_setpoint,
     mode_name,
 )
+from mavguard.proxy.vehicle import AttitudeSample, RateMeter, VehicleClock
 
 NAN = math.nan
 

@@ -12,7 +12,7 @@ from mavguard.estimation.gains import load_gains
 from mavguard.paths import shipped
 from mavguard.recording import iter_mcap_records
 from mavguard.replay.run import replay
-from mavguard.replay.source import _mcap_metadata
+from mavguard.replay.source import mcap_metadata
 from mavguard.testing import fly_scenario, start_stack
 
 pytestmark = pytest.mark.slow
@@ -54,7 +54,7 @@ def test_replay_reproduces_the_live_guard(recorded, which):
     d, res, summary = recorded
     live_flags, live_fh = _live(d / "g.mcap")
     assert len(live_flags) > 1000
-    meta = _mcap_metadata(str(d / "g.mcap"))["mavguard"]
+    meta = mcap_metadata(str(d / "g.mcap"))["mavguard"]
     cfg = GuardConfig.from_dict(json.loads(meta["config_toml"]))
     gains = load_gains(shipped("gains/default.json"))
     configs = {"monitor": cfg.engine_config(gains, compensation="none"),

@@ -1,13 +1,15 @@
-"""fast.extract against the pass through the guard: for every file either NotFast, or the same
-engine calls (CallLog arrays bit for bit), counters, events and SourceInfo."""
+"""The replay's reader: the guard pass over its events makes the same engine calls (CallLog
+arrays bit for bit), counters, events and SourceInfo as over a per-record reading of the file
+built as the forwarding loop builds its events; broken files, MCAP, live recordings."""
 
 import math
+import os
 import struct
 
 import numpy as np
 import pytest
 
-from mavguard.protocol import build_frame, sign_frame
+from mavguard.protocol import build_frame, decode, sign_frame, split
 from mavguard.protocol.messages import (
     Attitude,
     CommandAck,
@@ -16,22 +18,89 @@ from mavguard.protocol.messages import (
     SetPositionTargetLocalNed,
     SystemTime,
 )
+from mavguard.proxy.clock import seconds
+from mavguard.proxy.events import GuardSetpoint, gcs_datagram, vehicle_datagram
 from mavguard.recording import Direction, McapRecorder, TlogWriter, iter_tlog
-from mavguard.replay.fast import NotFast, extract
-from mavguard.replay.run import _options, guard_pass, replay
-from mavguard.replay.source import ReplayError
+from mavguard.replay.run import guard_calls, guard_pass, replay
+from mavguard.replay.source import SETPOINT, ReplayError, SourceInfo, events
 from mavguard.replay.synth import SynthOptions, write_flight_tlog
 
 FIELDS = ("ref_p", "ref_v", "ref_a", "ref_yaw", "t", "p", "v", "att", "ref", "ev_t", "ev_ref", "ev_before")
 
 
+class Pass:
+    def __init__(self, info, vehicles, events):
+        self.info, self.vehicles, self.events = info, vehicles, events
+
+
+def oracle_events(path):
+    """The per-record reading the vectorised tlog reader replaces: ``TlogReader`` record by
+    record, ``split``, and the events built from the bytes as the forwarding loop builds
+    them (the guard decodes them), with the recorder's link rules."""
+    from mavguard.recording import TlogReader
+
+    info = SourceInfo(str(path), "tlog", os.path.getsize(path))
+
+    def counted(raw):
+        items = split(raw)
+        for it in items:
+            info.frames_v1 += it.version == 1
+            info.frames_v2 += it.version == 2
+            info.signed += it.signed
+        return items
+
+    def gen():
+        reader = TlogReader(str(path))
+        held = None  # a link-1 setpoint waiting for its forwarded form
+        for t_us, raw in reader:
+            info.records += 1
+            link = t_us & 3
+            info.links[link] = info.links.get(link, 0) + 1
+            wall = seconds(t_us & ~3)
+            info.wall_start = wall if info.wall_start is None else info.wall_start
+            info.wall_end = wall
+            fr = split(raw)[0]
+            if held is not None:
+                h_wall, h_raw, h_fr = held
+                held = None
+                if link == 3 and fr.msgid == SETPOINT and (fr.seq, fr.sysid, fr.compid, raw[0]) == (
+                        h_fr.seq, h_fr.sysid, h_fr.compid, h_raw[0]):
+                    info.rewritten += 1
+                    yield gcs_datagram(h_raw, h_wall, int(h_wall * 1e9), {0: raw})
+                    continue
+                yield gcs_datagram(h_raw, h_wall, int(h_wall * 1e9))
+            counted(raw)
+            if fr.msgid == SETPOINT:
+                if link == 1:
+                    held = (wall, raw, fr)
+                    continue
+                if link == 3 and (fr.sysid, fr.compid) == (255, 191):
+                    yield GuardSetpoint(wall, int(wall * 1e9), decode(fr))
+                    continue
+                yield gcs_datagram(raw, wall, int(wall * 1e9))
+            else:
+                yield vehicle_datagram(raw, wall, int(wall * 1e9))
+        if held is not None:
+            yield gcs_datagram(held[1], held[0], int(held[0] * 1e9))
+        if reader.error is not None:
+            info.error, info.error_offset = reader.error.reason, reader.error.offset
+
+    return info, gen()
+
+
+def run(info_stream, use_attitude=True):
+    info, stream = info_stream
+    vehicles, evs = guard_calls(stream, use_attitude)
+    return Pass(info, vehicles, evs)
+
+
 def same(path, use_attitude=True):
-    """``extract`` gives what the guard pass gives, or declines: the extraction, or the NotFast."""
-    try:
-        f = extract(str(path), use_attitude, None, _options())
-    except NotFast as exc:
-        return exc
-    g = guard_pass(str(path), use_attitude)
+    """The guard pass over the vectorised reader's events makes the calls it makes over the
+    per-record reading of the same file (tlog); an MCAP has one reader: its pass."""
+    f = run(events(str(path)), use_attitude)
+    if str(path).endswith(".mcap"):
+        return f
+    g = run(oracle_events(str(path)), use_attitude)
     assert f.info == g.info
     assert list(f.info.links) == list(g.info.links)
     assert f.vehicles.keys() == g.vehicles.keys()
@@ -70,10 +139,9 @@ def synth(tmp_path_factory):
     return out
 
 
-@pytest.mark.parametrize("name", [n for n in SYNTH if n != "second_vehicle"])
-def test_synthetic_flights_give_the_guard_pass_calls(synth, name):
+@pytest.mark.parametrize("name", list(SYNTH))
+def test_synthetic_flights_give_the_per_record_calls(synth, name):
     f = same(synth[name])
-    assert not isinstance(f, NotFast), f
     c = f.vehicles[1].counters
     if name == "global":
         assert c["estimated"] == 0 and c["setpoints"] == 0
@@ -85,8 +153,10 @@ def test_synthetic_flights_give_the_guard_pass_calls(synth, name):
         assert f.info.frames_v1 > 0
 
 
-def test_two_vehicles_are_left_to_the_guard_pass(synth):
-    assert isinstance(same(synth["second_vehicle"]), NotFast)
+def test_two_vehicles_each_get_their_own_calls(synth):
+    f = same(synth["second_vehicle"])
+    assert set(f.vehicles) == {1, 2}
+    assert f.vehicles[2].counters["telemetry_samples"] > 0
 
 
 def test_without_attitude(synth):
@@ -117,38 +187,27 @@ def test_a_tlog_that_breaks_part_way(synth, tmp_path):
     assert same(p).info.error is not None
 
 
-def test_the_tlog_timestamp_bound_is_the_readers():
-    from mavguard.recording.tlog import TLOG_TIME_MAX_US
-    from mavguard.replay.fast import _TLOG_TIME_MAX_US
-
-    assert _TLOG_TIME_MAX_US == TLOG_TIME_MAX_US
-
-
 def test_files_without_a_vehicle(tmp_path):
     junk = tmp_path / "junk.tlog"
     junk.write_bytes(np.random.default_rng(1).integers(0, 256, 5000, dtype=np.uint8).tobytes())
-    assert isinstance(same(junk), NotFast)
+    f = same(junk)
+    assert f.vehicles == {} and f.info.error is not None and f.info.error_offset == 0
     empty = tmp_path / "empty.tlog"
     empty.write_bytes(b"")
     with pytest.raises(ReplayError):
-        extract(str(empty))
+        events(str(empty))
 
 
-def test_replay_uses_the_fast_path_and_matches_the_exact_one(synth):
+def test_replay_runs_both_vehicles_through_the_engine(synth):
     from tests.estimation.helpers import GAINS, RIGID_BODY
 
     cfg = {m: RIGID_BODY.engine_config(GAINS, compensation=c) for m, c in
            (("monitor", "none"), ("compensate", RIGID_BODY.compensation.mode))}
-    path = str(synth["mavlink1"])
-    fast = replay(path, lambda m: cfg[m])
-    exact = replay(path, lambda m: cfg[m], exact=True)
-    assert fast.guard_pass is None and exact.guard_pass
-    a, b = fast.vehicles[1], exact.vehicles[1]
-    assert a.counters == b.counters and fast.info == exact.info and fast.mode == exact.mode
-    for name in ("t", "p", "p_d", "attitude", "flag", "F_hat"):
-        assert np.array_equal(getattr(a.track, name), getattr(b.track, name), equal_nan=True), name
     two = replay(str(synth["second_vehicle"]), lambda m: cfg[m])
-    assert two.guard_pass and set(two.vehicles) == {1, 2}
+    assert set(two.vehicles) == {1, 2} and two.mode == "compensate"
+    one = replay(str(synth["clean"]), lambda m: cfg[m])
+    a, b = one.vehicles[1].track, two.vehicles[1].track
+    assert a.flag.size > 0 and b.flag.size > 0
 
 
 # -- random recordings: every rule the pass mirrors ----------------------------------------------
@@ -269,7 +328,6 @@ def test_random_tlogs(tmp_path, seed):
     path = tmp_path / "r.tlog"
     _write_tlog(path, _Gen(seed, 2500).records())
     f = same(path, use_attitude=seed % 4 != 3)
-    assert not isinstance(f, NotFast), f
     c = f.vehicles[1].counters
     assert c["telemetry_samples"] > 300 and c["setpoints"] > 500
 
@@ -303,11 +361,10 @@ def test_random_mcaps(tmp_path, seed):
     path = tmp_path / "r.mcap"
     _write_mcap(path, _Gen(100 + seed, 2000).records())
     f = same(path)
-    assert not isinstance(f, NotFast), f
     assert f.info.rewritten > 100 and f.vehicles[1].counters["estimated"] > 0
 
 
-def test_a_broken_mcap_is_left_to_the_guard_pass(tmp_path):
+def test_a_broken_mcap_is_analysed_up_to_the_break(tmp_path):
     path = tmp_path / "r.mcap"
     _write_mcap(path, _Gen(7, 1500).records())
     data = path.read_bytes()
@@ -321,9 +378,9 @@ def test_a_broken_mcap_is_left_to_the_guard_pass(tmp_path):
                                 data[:at] + bytes([data[at] ^ 1]) + data[at + 1:]]):
         p = tmp_path / f"b{i}.mcap"
         p.write_bytes(broken)
-        assert isinstance(same(p), NotFast)
-        assert guard_pass(str(p)).info.error is not None
-    for at in range(100, len(data), len(data) // 37):  # anywhere: declined, or the same result
+        info, calls, _ = guard_pass(str(p))
+        assert info.error is not None and calls[1].counters["estimated"] > 0
+    for at in range(100, len(data), len(data) // 37):  # anywhere: read up to the damage, no traceback
         p.write_bytes(data[:at] + bytes([data[at] ^ 0x20]) + data[at + 1:])
         same(p)
 
@@ -356,6 +413,7 @@ def test_mcap_message_indexes_are_only_a_hint(tmp_path):
     path = tmp_path / "r.mcap"
     _write_mcap(path, _Gen(11, 1500).records())
     data = path.read_bytes()
+    ref = same(path)
     shift = lambda k, rec: rec[:23] + struct.pack("<Q", struct.unpack_from("<Q", rec, 23)[0] + 1) + rec[31:]
     for i, edit in enumerate([lambda k, rec: b"",  # none
                               lambda k, rec: shift(k, rec) if k % 5 == 2 else rec,  # an offset off by one
@@ -363,8 +421,9 @@ def test_mcap_message_indexes_are_only_a_hint(tmp_path):
         p = tmp_path / f"i{i}.mcap"
         p.write_bytes(_edit_indexes(data, edit))
         f = same(p)
-        assert not isinstance(f, NotFast), f
-        assert f.vehicles[1].counters["estimated"] > 0
+        for name in FIELDS:  # the file's order, whatever the indexes say
+            assert np.array_equal(getattr(f.vehicles[1].log, name), getattr(ref.vehicles[1].log, name),
+                                  equal_nan=True), name
 
 
 def test_a_bad_crc_anywhere_is_where_the_reader_stops(tmp_path):
@@ -378,7 +437,6 @@ def test_a_bad_crc_anywhere_is_where_the_reader_stops(tmp_path):
         path = tmp_path / f"bad{k}.tlog"
         path.write_bytes(b"".join(body[:k]) + bytes(raw) + b"".join(body[k + 1:]))
         f = same(path)
-        assert not isinstance(f, NotFast), f
         stops += f.info.error_offset == len(b"".join(body[:k]))  # not when it became another dialect's msgid
     assert stops >= 10
 
@@ -405,7 +463,6 @@ def live(tmp_path_factory):
 def test_live_recordings(live, which):
     """The daemon's own recordings of a compensated flight (rewrites, the guard's refreshes)."""
     f = same(live / which)
-    assert not isinstance(f, NotFast), f
     v = f.vehicles[1]
     assert v.autopilot == "px4" and v.counters["estimated"] > 1000 and f.info.rewritten > 100
     assert np.count_nonzero(np.isnan(v.log.ev_t)) < 5  # refreshes and forwards timed on the vehicle clock
