@@ -38,6 +38,7 @@ class SynthOptions:
     scenario: str = "paper-bias"
     duration: Optional[float] = None  # vehicle seconds (default: the scenario's)
     rate: float = 50.0
+    setpoint_rate: Optional[float] = None  # the GCS's setpoints [Hz] (default: the telemetry rate)
     compensate: bool = True
     plant: Optional[str] = None
     t0_wall: float = 1.7e9  # wall clock of the first record [s]
@@ -62,6 +63,9 @@ def write_flight_tlog(path: str, opts: SynthOptions, guard=None, gains=None) -> 
     plant_rate = 500.0
     dtp = 1.0 / plant_rate
     every = int(round(plant_rate / opts.rate))
+    sp_every = int(round(plant_rate / (opts.setpoint_rate or opts.rate)))
+    if sp_every % every:
+        raise ValueError("setpoint_rate must divide the telemetry rate")
     p0, v0, _ = sc.trajectory.at(0.0)
     plant = make_plant(kind, sc.params, position=p0, velocity=v0)
     noise = Noise(sc.noise.sigma_p, sc.noise.sigma_v, sc.noise.sigma_att, 0.0, seed=sc.noise.seed + 1)
@@ -118,28 +122,29 @@ def write_flight_tlog(path: str, opts: SynthOptions, guard=None, gains=None) -> 
                         last = key
                     out["t"].append(t)
                     out["F_hat"].append(o.F_hat.copy())
-                # the GCS's setpoint, as the guard forwards it
-                ref = to_reference(sp)
-                fwd_ref = engine.forward(ref, t)
-                engine.forwarded(fwd_ref, t)
-                fwd = to_setpoint(fwd_ref)
-                wall_sp = wall + 5e-4
-                if opts.global_setpoints_only:
-                    put(mav2.MAVLink_position_target_global_int_message(tb, 6, 0b110111111000, 0, 0, 10.0,
-                                                                        0, 0, 0, 0, 0, 0, 0, 0), wall_sp, 3,
-                        mav=gcs)
-                else:
-                    orig = _setpoint(mav2, tb, sp)
-                    new = _setpoint(mav2, tb, fwd)
-                    if fwd_ref is not ref:
-                        ob = orig.pack(gcs)
-                        tl.write(bytes(ob), (int(wall_sp * 1e6) & ~3) | 1)
-                        nb = new.pack(gcs)
-                        tl.write(bytes(nb), (int(wall_sp * 1e6) & ~3) | 3)
+                if k % sp_every == 0:
+                    # the GCS's setpoint, as the guard forwards it
+                    ref = to_reference(sp)
+                    fwd_ref = engine.forward(ref, t)
+                    engine.forwarded(fwd_ref, t)
+                    fwd = to_setpoint(fwd_ref)
+                    wall_sp = wall + 5e-4
+                    if opts.global_setpoints_only:
+                        put(mav2.MAVLink_position_target_global_int_message(tb, 6, 0b110111111000, 0, 0, 10.0,
+                                                                            0, 0, 0, 0, 0, 0, 0, 0), wall_sp, 3,
+                            mav=gcs)
                     else:
-                        ob = orig.pack(gcs)
-                        tl.write(bytes(ob), (int(wall_sp * 1e6) & ~3) | 3)
-                    gcs.seq = (gcs.seq + 1) % 256
+                        orig = _setpoint(mav2, tb, sp)
+                        new = _setpoint(mav2, tb, fwd)
+                        if fwd_ref is not ref:
+                            ob = orig.pack(gcs)
+                            tl.write(bytes(ob), (int(wall_sp * 1e6) & ~3) | 1)
+                            nb = new.pack(gcs)
+                            tl.write(bytes(nb), (int(wall_sp * 1e6) & ~3) | 3)
+                        else:
+                            ob = orig.pack(gcs)
+                            tl.write(bytes(ob), (int(wall_sp * 1e6) & ~3) | 3)
+                        gcs.seq = (gcs.seq + 1) % 256
             if k == n:
                 break
             plant.set_setpoint(sc.attack.tamper(fwd, t))
