@@ -43,19 +43,27 @@ from mavguard.protocol import (
     split,
 )
 from mavguard.protocol.errors import ProtocolError
+from mavguard.protocol.messages import Attitude, LocalPositionNed, Statustext, SystemTime
+from mavguard.protocol.setpoint import MASK_POSITION_VELOCITY_ACCELERATION, CoordinateFrame
 from mavguard.protocol.signing import Signer
+from mavguard.proxy.autopilot import (
+    AUTOPILOT_ARDUPILOT,
+    AUTOPILOT_INVALID,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_TYPE_GCS,
+)
 from mavguard.proxy.links import open_link
 
 __all__ = ["LeadIn", "ScriptedGcs", "FlightLog", "GcsError", "tracking_metrics",
            "MASK_PVA"]
 
-MASK_PVA = 0x0C00  # position + velocity + acceleration, yaw and yaw rate ignored (3072)
-MAV_FRAME_LOCAL_NED = 1
-AUTOPILOT_PX4, AUTOPILOT_ARDUPILOT, AUTOPILOT_INVALID = 12, 3, 8
-MAV_TYPE_GCS = 6
-ARMED = 0x80
+MASK_PVA = MASK_POSITION_VELOCITY_ACCELERATION  # p + v + a, yaw and yaw rate ignored (3072)
+MAV_FRAME_LOCAL_NED = CoordinateFrame.LOCAL_NED
+ARMED = MAV_MODE_FLAG_SAFETY_ARMED
+_HEARTBEAT, _STATUSTEXT, _LPN = Heartbeat.MSG_ID, Statustext.MSG_ID, LocalPositionNed.MSG_ID
+#: what the GCS reads: HEARTBEAT, STATUSTEXT, and the time_boot_ms of ATTITUDE, LOCAL_POSITION_NED, SYSTEM_TIME
+_READS = frozenset((_HEARTBEAT, _STATUSTEXT, Attitude.MSG_ID, _LPN, SystemTime.MSG_ID))
 CMD_ARM, CMD_DO_SET_MODE = 400, 176
-_CLOCK_MSGS = frozenset((30, 32, 2))  # ATTITUDE, LOCAL_POSITION_NED, SYSTEM_TIME (time_boot_ms)
 
 
 class GcsError(RuntimeError):
@@ -206,13 +214,13 @@ class ScriptedGcs:
                 if type(item) is not Frame or item.sysid != self.target_system:
                     continue
                 mid = item.msgid
-                if mid not in (0, 2, 30, 32, 253):
+                if mid not in _READS:
                     continue
                 try:
                     msg = decode(item)
                 except ProtocolError:
                     continue
-                if mid == 0:
+                if mid == _HEARTBEAT:
                     if msg.autopilot == AUTOPILOT_INVALID or msg.type == MAV_TYPE_GCS:
                         continue
                     prev = self.vehicle
@@ -225,13 +233,13 @@ class ScriptedGcs:
                     if self.log.in_mode_at is None and self.in_setpoint_mode():
                         self.log.in_mode_at = self.clock.now(wall)
                     continue
-                if mid == 253:
+                if mid == _STATUSTEXT:
                     self.log.statustext.append((self.clock.now(wall), msg.severity, msg.text,
                                                 item.sysid, item.compid))
                     continue
                 t = msg.time_boot_ms / 1000.0
                 self.clock.update(t, wall)
-                if mid == 32:
+                if mid == _LPN:
                     self.log.samples.append((t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall))
 
     def in_setpoint_mode(self) -> bool:

@@ -33,7 +33,7 @@ Frames split across two datagrams are not reassembled: UDP MAVLink senders emit
 whole frames per datagram, and a tail that does not fit is reported as garbage.
 
 Cost: one datagram holding one frame costs a few microseconds (header peek, one
-C-implemented CRC, one small object); see ``tests/protocol/test_perf.py``.
+C-implemented CRC, one small object); see ``bench/protocol.py``.
 """
 
 from __future__ import annotations
