@@ -57,6 +57,7 @@ if str(ROOT) not in sys.path:
 from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
 
 from mavguard.protocol import Frame, split  # noqa: E402
+from mavguard.protocol.setpoint import MASK_POSITION_VELOCITY_ACCELERATION, CoordinateFrame  # noqa: E402
 
 PATHS = ("direct", "asyncio", "monitor", "compensate", "compensate-thread", "mavproxy")
 TIMED = frozenset((30, 32, 33, 84))  # time_boot_ms first in the payload: key on it
@@ -143,7 +144,7 @@ class Traffic:
 
     def setpoint(self) -> bytes:
         return bytes(M.MAVLink_set_position_target_local_ned_message(
-            self.ms(), 1, 1, 1, 3072, 0.5, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(self.gcs))
+            self.ms(), 1, 1, CoordinateFrame.LOCAL_NED, MASK_POSITION_VELOCITY_ACCELERATION, 0.5, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(self.gcs))
 
     def filler(self, towards_vehicle: bool) -> bytes:
         """A frame the guard only forwards; unique (it keys itself by its bytes)."""
@@ -535,7 +536,7 @@ def main(argv=None) -> int:
             v = next(iter(path.summary["vehicles"].values()), {})
             res["guard"] = {"setpoints_rewritten": path.summary["frames"]["setpoints_rewritten"],
                             "flag": v.get("flag"), "step_cost_us": v.get("step_cost_us"),
-                            "skipped": v.get("skipped"), "fail_open": v.get("fail_open"),
+                            "steps": v.get("steps"), "fail_open": v.get("fail_open"),
                             "fail_open_events": path.summary["guard"]["fail_open_events"],
                             "refreshes": path.summary["frames"]["guard_frames_to_vehicle"]}
         results[name] = res

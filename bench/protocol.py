@@ -46,6 +46,7 @@ if str(ROOT) not in sys.path:
 
 from pymavlink.dialects.v20 import ardupilotmega as dialect  # noqa: E402
 
+from mavguard.protocol.setpoint import ACCELERATION_IGNORE, MASK_POSITION_YAW  # noqa: E402
 from mavguard.protocol import (  # noqa: E402
     Frame,
     SetPositionTargetLocalNed,
@@ -77,7 +78,7 @@ def datagrams() -> dict[str, bytes]:
     pos = _pack(dialect.MAVLink_local_position_ned_message(1000, 0.7, 0.1, -1.0, 0.2, 0.3, 0.0), 2)
     hb = _pack(dialect.MAVLink_heartbeat_message(0, 6, 8, 192, 4, 3), 3, 255, 190)
     sp = _pack(dialect.MAVLink_set_position_target_local_ned_message(
-        1000, 1, 1, 1, 2552, 0.75, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0), 4, 255, 190)
+        1000, 1, 1, 1, MASK_POSITION_YAW, 0.75, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0), 4, 255, 190)
     return {"gcs heartbeat": hb, "vehicle attitude": att, "vehicle 3 frames": att + pos + att, "gcs setpoint": sp}
 
 
@@ -110,7 +111,7 @@ def pymavlink_rewrite(mav, datagram: bytes) -> bytes:
     """The same rewrite the pymavlink way: parse, set the fields, pack again (its header kept)."""
     (msg,) = mav.parse_buffer(datagram)
     msg.afx, msg.afy, msg.afz = ACCEL
-    msg.type_mask &= ~0x1C0
+    msg.type_mask &= ~ACCELERATION_IGNORE
     out = dialect.MAVLink(None, msg.get_srcSystem(), msg.get_srcComponent())
     out.seq = msg.get_seq()
     return bytes(msg.pack(out))
@@ -133,7 +134,7 @@ def protocol_figures(number: int, repeat: int) -> list[dict]:
     f32 = [struct.unpack("<f", struct.pack("<f", a))[0] for a in ACCEL]
     for out in (rewrite(d["gcs setpoint"]), pymavlink_rewrite(pymavlink_parser(), d["gcs setpoint"])):
         (check,) = pymavlink_parser().parse_buffer(out)
-        if [check.afx, check.afy, check.afz] != f32 or check.type_mask != 2552 & ~0x1C0:
+        if [check.afx, check.afy, check.afz] != f32 or check.type_mask != MASK_POSITION_YAW & ~ACCELERATION_IGNORE:
             raise AssertionError("a rewrite did not set the acceleration")
     if peek(d["vehicle 3 frames"]) != d["vehicle 3 frames"]:
         raise AssertionError("peek changed the datagram")
