@@ -562,8 +562,8 @@ def main(argv=None) -> int:
         g = results.get(name, {}).get("guard")
         if g:
             print(f"{name}: flag {g['flag']}, setpoints rewritten {g['setpoints_rewritten']}, corrections "
-                  f"refreshed {g['refreshes']}, estimator {g['step_cost_us']} us per sample, skipped "
-                  f"{g['skipped']}, fail-open events {g['fail_open_events']}")
+                  f"refreshed {g['refreshes']}, estimator {g['step_cost_us']} us per sample, steps "
+                  f"{g['steps']}, fail-open events {g['fail_open_events']}")
     if not args.no_estimator:
         cost = estimator_cost()
         results["estimator_us_per_sample"] = cost
