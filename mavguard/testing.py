@@ -76,7 +76,7 @@ from sitl_mock.testing import (
 from sitl_mock.attacks import NoAttack
 from sitl_mock.scenario import find_scenario, load_scenario
 
-from . import paths
+from . import paths, sched
 from .config import GuardConfig
 from .gcs import LeadIn, ScriptedGcs, tracking_metrics
 from .sim import harmonic_omega
@@ -88,6 +88,8 @@ __all__ = [
 ]
 
 DEFAULT_RAMP = 2.0  # vehicle seconds of smooth lead-in onto the circle
+#: the real-time priority of the stacks' processes (``start_stack``), where the system allows it
+REALTIME = 10
 _MAIN = "import sys; from mavguard.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
@@ -124,9 +126,11 @@ def guard_argv(vehicle: str, *, gcs: str = "udpin:127.0.0.1:0", mode: str = "mon
                record: Optional[Union[str, Path]] = None, tlog: Optional[Union[str, Path]] = None,
                signing_key: Optional[str] = None, delivery: Optional[str] = None,
                duration: Optional[float] = DEFAULT_DURATION, status_interval: float = 1.0,
-               extra_args: Sequence[str] = ()) -> list[str]:
+               realtime: Optional[int] = None, extra_args: Sequence[str] = ()) -> list[str]:
     argv = [sys.executable, "-c", _MAIN, "proxy", "--gcs", gcs, "--vehicle", vehicle, "--mode", mode,
             "--status-interval", repr(float(status_interval))]
+    if realtime is not None:
+        argv += ["--realtime", str(int(realtime))]
     for flag, val in (("--config", config), ("--gains", gains), ("--record", record), ("--tlog", tlog),
                       ("--signing-key", signing_key), ("--delivery", delivery)):
         if val is not None:
@@ -252,6 +256,7 @@ class Stack:
         self.lead_in = None
         self.t0 = 0.0
         self.speed = 1.0
+        self.realtime: Optional[int] = None
         self.mode = "monitor"
         self.autopilot = "px4"
         self.attack_log: Optional[Path] = None
@@ -323,18 +328,25 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
                 config: Optional[Union[str, Path]] = None, signing_key: Optional[str] = None,
                 delivery: Optional[str] = None, guard_args: Sequence[str] = (),
                 vehicle_kwargs: Optional[dict] = None, attacker_kwargs: Optional[dict] = None,
-                guard: bool = True) -> Stack:
+                guard: bool = True, realtime: Optional[int] = REALTIME) -> Stack:
     """Start guard, attacker and vehicle for ``scenario`` (see the module docstring).
 
     ``attack`` replaces the scenario's attack (a dict as in a scenario's [attack] table,
     times in the paper's frame, i.e. before the ``t0`` shift); ``attacker=False`` wires
     the guard straight to the vehicle; ``guard=False`` leaves the guard out (the GCS
     then talks to the attacker: ``stack.gcs_url`` is the attacker's upstream).
+
+    ``realtime``: the guard, the attacker, the vehicle and (in ``fly_scenario``) the GCS run
+    at this real-time priority where the system allows it (root), None: normal priority.
+    The vehicle, the link and the ground station are the world the guard sits in: on a
+    busy machine at ``speed`` 5 a process of them descheduled for 2 ms wall is 10 ms of
+    vehicle time, which no real vehicle or radio does (``mavguard.sched``).
     """
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     st = Stack()
     st.speed, st.mode, st.autopilot = float(speed), mode, autopilot
+    st.realtime = realtime
     st.t0 = default_t0(speed) if t0 is None else float(t0)
     if scenario is not None:
         st.scenario = load_scenario(scenario)
@@ -349,7 +361,8 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
             st.record = Path(record) if record else None
             st.tlog = Path(tlog) if tlog else None
             st.guard = start_guard("udpin:127.0.0.1:0", mode=mode, config=config, record=record, tlog=tlog,
-                                   signing_key=signing_key, delivery=delivery, extra_args=guard_args)
+                                   signing_key=signing_key, delivery=delivery, extra_args=guard_args,
+                                   realtime=realtime)
             upstream = f"udpout:127.0.0.1:{st.guard.vehicle_port}"
         else:
             upstream = "udpin:127.0.0.1:0"
@@ -367,6 +380,8 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
             st.attack_log = Path(akw.setdefault("log", work / "attack.jsonl"))
             akw.setdefault("speed_hint", speed)
             st.attacker = start_attacker("udpin:127.0.0.1:0", upstream=upstream, **akw)
+            if realtime is not None:
+                sched.realtime(realtime, st.attacker.pid)
             downstream_url = f"udpout:127.0.0.1:{int(st.attacker.ready['downstream'].rsplit(':', 1)[1])}"
         elif guard:
             downstream_url = f"udpout:127.0.0.1:{st.guard.vehicle_port}"
@@ -381,6 +396,8 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
             st.vehicle = start_vehicle(autopilot, speed=speed, **vkw)
         else:
             st.vehicle = start_vehicle(autopilot, speed=speed, link=downstream_url, **vkw)
+        if realtime is not None:
+            sched.realtime(realtime, st.vehicle.pid)
     except BaseException:
         st.stop()
         raise
@@ -410,8 +427,13 @@ def fly_scenario(stack: Stack, *, stop_after: bool = True, stop=None, gcs_kwargs
     if stack.lead_in is None:
         raise ValueError("the stack has no scenario to fly")
     gkw = {"speed_hint": stack.speed, **(gcs_kwargs or {})}
-    with ScriptedGcs(stack.gcs_url, **gkw) as gcs:
-        log = gcs.fly(stack.lead_in.at, stack.t_end, stop=stop)
+    rt = getattr(stack, "realtime", None) is not None and sched.realtime(stack.realtime) is None
+    try:
+        with ScriptedGcs(stack.gcs_url, **gkw) as gcs:
+            log = gcs.fly(stack.lead_in.at, stack.t_end, stop=stop)
+    finally:
+        if rt:
+            sched.normal()
     final = stack.stop() if stop_after else {}
     return flight_result(stack, log, final.get("guard"))
 

@@ -19,6 +19,7 @@ from typing import Optional
 
 from mavguard.estimation.engine import Engine
 from mavguard.options import UserError, guard_config, guard_gains
+from mavguard.sched import MAX_PRIORITY, realtime
 
 from .detect import DetectStage, Estimators
 from .guard import Guard, GuardOptions
@@ -86,6 +87,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--status-interval", type=float, default=1.0, metavar="S",
                    help="one status line on stderr every S wall seconds (0: none)")
     p.add_argument("--no-statustext", action="store_true", help="do not send STATUSTEXT alerts to the GCS")
+    p.add_argument("--realtime", type=int, default=None, metavar="PRIO",
+                   help="run with real-time priority PRIO (1-99, SCHED_RR; needs root or CAP_SYS_NICE), so "
+                        "that other jobs on a busy companion computer cannot delay the correction "
+                        "(docs/proxy.md, 'Scheduling'); refused: a warning, normal priority")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall seconds")
     p.set_defaults(func=_cli_entry)
     return p
@@ -213,8 +218,16 @@ def _emit(doc: dict) -> None:
 def run(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError("--duration must be positive")
+    if args.realtime is not None and not 1 <= args.realtime <= MAX_PRIORITY:
+        raise UserError(f"--realtime must be 1..{MAX_PRIORITY}")
     t0 = time.monotonic()
     fwd, guard, record, alert, info = build(args)
+    rt = None
+    if args.realtime is not None:
+        why = realtime(args.realtime)  # before the loop starts: its threads inherit the policy
+        rt = why is None
+        if why is not None:
+            guard.log({"event": "warning", "text": f"--realtime {args.realtime}: {why}; normal priority"})
     stop = StopFlag()
 
     def handler(signum, _frame):
@@ -227,7 +240,7 @@ def run(args) -> int:
         pass
     _emit({"event": "ready", "program": PROGRAM, "pid": os.getpid(), "gcs": fwd.gcs.url,
            "vehicle": fwd.vehicle.url, **info, "record": args.record, "tlog": args.tlog,
-           "signing": args.signing_key is not None, "duration": args.duration})
+           "signing": args.signing_key is not None, "duration": args.duration, "realtime": rt})
     reason = "stopped"
     try:
         reason = fwd.run(stop, args.duration)
