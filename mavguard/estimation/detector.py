@@ -54,6 +54,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from .linalg import columns
+
 SAFE, ATTACK, AUD, AUD_AND_ATTACK = 0, 1, 2, 3
 FLAG_NAMES = {SAFE: "safe", ATTACK: "under attack", AUD: "under AUD",
               AUD_AND_ATTACK: "under AUD and attack"}
@@ -70,31 +74,6 @@ class Persistent:
     def reset(self) -> None:
         self.state = False
         self._since = 0.0
-
-    def run(self, dt: float, evidence) -> list:
-        """``update`` for a sequence of evidence sampled every ``dt``: the states after
-        each sample.  Works through the runs of equal evidence, not sample by sample."""
-        out = []
-        n = len(evidence)
-        k = 0
-        while k < n:
-            e = bool(evidence[k])
-            j = k
-            while j < n and bool(evidence[j]) == e:
-                j += 1
-            if e == self.state:
-                self._since = 0.0
-                out.extend([self.state] * (j - k))
-            else:
-                need = self.t_on if e else self.t_off
-                for _ in range(k, j):
-                    self._since += dt
-                    if self._since >= need - 1e-9:
-                        self.state = e
-                        self._since = 0.0
-                    out.append(self.state)
-            k = j
-        return out
 
     def update(self, dt: float, evidence: bool) -> bool:
         if evidence == self.state:
@@ -135,6 +114,12 @@ class Detector:
     ``kp_min``: the smallest position gain of the vehicle model, for the default
     F_hat threshold (module doc, 3.).  ``F_hat`` None in ``update``: no force
     condition on the tracking-error rule (the paper's Eq. 28 reading).
+
+    A sample is two parts, so that the engine's batch path runs the same code:
+    ``conditions`` (the low-pass filters and the thresholds, on one sample or on rows
+    of samples) and ``decide`` (the warm-up, the persistence and the verdict: a state
+    machine, one sample at a time).  ``update`` is the two for one sample; ``run``
+    for a sequence.
     """
 
     def __init__(self, config: DetectorConfig | None = None, sigma_p: float = 0.0, rate: float = 50.0,
@@ -149,10 +134,10 @@ class Detector:
         self.thresholds = {"eps": eps,
                            "eps_x": noise_threshold(c.eps_x, sigma_p, 1.0 / rate, c.tau),
                            "r": c.r_threshold, "f": f}
-        c = self.cfg
         self._attack = Persistent(c.t_on, c.t_off)
         self._uio = Persistent(c.t_on, c.t_off)
         self._track = Persistent(c.t_on, c.t_off)
+        self._gains: dict = {}
         self.reset()
 
     def reset(self) -> None:
@@ -162,9 +147,7 @@ class Detector:
         self.ep_f = 0.0
         self.xt_f = 0.0
         self.fh_f = 0.0
-        self._ep = [0.0, 0.0, 0.0]
-        self._xt = [0.0, 0.0, 0.0]
-        self._fh = [0.0, 0.0, 0.0]
+        self._y = [0.0] * 9  # the filtered e_p, x_tilde_p, F_hat
         self.flag = SAFE
         self.compensated = False
         self.attack = False
@@ -177,92 +160,115 @@ class Detector:
         """Past the warm-up: verdicts (and compensation) may start."""
         return self.elapsed >= self.cfg.warmup - 1e-9
 
-    def update_many(self, dt: float, e_p, x_tilde, r, F_hat=None):
-        """``update`` for N samples every ``dt`` seconds (the engine's linear path).
-        Requires ``armed``.  Returns per sample: the flags, the attack evidence (r above
-        its threshold), the attack condition and the filtered |e_p|; ``compensated`` is
-        left to the caller, which knows when compensation ran."""
-        import numpy as np
+    def _filter_gains(self, dt: float, rows: bool) -> tuple:
+        """k = 1 - exp(-dt / tau), a = 1 - k, and for rows the block weights of ``ema``."""
+        hit = self._gains.get(dt)
+        if hit is None or (rows and hit[2] is None):
+            c = self.cfg
+            k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
+            hit = (k, 1.0 - k) + (ema_weights(k, EMA_BLOCK) if rows else (None, None))
+            if len(self._gains) > 64:
+                self._gains.clear()
+            self._gains[dt] = hit
+        return hit
 
-        c = self.cfg
-        n = len(r)
-        k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
-        a = 1.0 - k
-        ep = _ema(np.asarray(e_p, dtype=float), np.array(self._ep), a, k)
-        xt = _ema(np.asarray(x_tilde, dtype=float)[:, :3], np.array(self._xt), a, k)
-        ep_n = np.sqrt((ep * ep).sum(axis=1))
-        xt_n = np.sqrt((xt * xt).sum(axis=1))
+    def filtered(self, dt: float, e_p, x_tilde, F_hat=None) -> tuple:
+        """The low-pass of e_p, x_tilde_p and F_hat (the module doc, Noise) over one sample
+        (1-D arrays) or rows of samples every ``dt``: the norms |e_p_f|, |x_tilde_p_f| and
+        |F_hat_f| (None without F_hat), floats or arrays of m."""
+        rows = e_p.ndim > 1
+        c = 6 if F_hat is None else 9
+        if rows:
+            xt = x_tilde[:, :3]
+            x = np.concatenate((e_p, xt) if F_hat is None else (e_p, xt, F_hat), axis=1)
+            y = ema(x, np.array(self._y[:c]), *self._filter_gains(dt, True))
+            self._y[:c] = y[-1].tolist()
+        else:
+            x = e_p.tolist() + x_tilde.tolist()[:3] + ([] if F_hat is None else F_hat.tolist())
+            y = self._y[:c] = ema(x, self._y[:c], *self._filter_gains(dt, False))
+        xp, f = columns(y)
+        ep_f = xp.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        xt_f = xp.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
+        fh_f = xp.sqrt(f[6] * f[6] + f[7] * f[7] + f[8] * f[8]) if c == 9 else None
+        last = (lambda a: float(a[-1])) if rows else (lambda a: a)  # noqa: E731
+        self.ep_f, self.xt_f = last(ep_f), last(xt_f)
+        if fh_f is not None:
+            self.fh_f = last(fh_f)
+        return ep_f, xt_f, fh_f
+
+    def conditions(self, dt: float, e_p, x_tilde, r, F_hat=None) -> tuple:
+        """``filtered`` and the thresholds: per sample (bools, or lists for rows) the
+        attack evidence (r above its threshold), the UIO condition (|x_tilde_p| above
+        eps_x), the tracking condition (|e_p| above eps, and |F_hat| above f when F_hat
+        is given) and the compensated condition (|e_p| within eps)."""
         th = self.thresholds
-        ev = np.asarray(r) > th["r"]
-        att = self._attack.run(dt, ev)
-        uio = self._uio.run(dt, xt_n > th["eps_x"])
-        off_track = ep_n > th["eps"]
+        ep, xt, fh = self.filtered(dt, e_p, x_tilde, F_hat)
+        track = ep > th["eps"]
         if F_hat is not None:
-            fh = _ema(np.asarray(F_hat, dtype=float), np.array(self._fh), a, k)
-            fh_n = np.sqrt((fh * fh).sum(axis=1))
-            off_track &= fh_n > th["f"]
-            self._fh, self.fh_f = fh[-1].tolist(), float(fh_n[-1])
-        track = self._track.run(dt, off_track)
-        flags = [(AUD_AND_ATTACK if u else ATTACK) if at else (AUD if (u or tr) else SAFE)
-                 for at, u, tr in zip(att, uio, track)]
-        self.elapsed += dt * n
-        self._ep, self._xt = ep[-1].tolist(), xt[-1].tolist()
-        self.ep_f, self.xt_f = float(ep_n[-1]), float(xt_n[-1])
-        self.evidence = bool(ev[-1])
-        self.attack = att[-1]
-        self.aud = uio[-1] or (track[-1] and not self.attack)
-        self.flag = flags[-1]
-        return flags, ev, att, ep_n
+            track = track & (fh > th["f"])
+        if isinstance(ep, float):
+            return r > th["r"], xt > th["eps_x"], track, ep <= th["eps"]
+        return (r > th["r"]).tolist(), (xt > th["eps_x"]).tolist(), track.tolist(), (ep <= th["eps"]).tolist()
 
-    def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool, F_hat=None) -> int:
-        c = self.cfg
+    def decide(self, dt: float, evidence: bool, uio: bool, track: bool, near: bool, compensating: bool) -> int:
+        """One sample's verdict from its conditions (``conditions``): the warm-up, the
+        persistence of each condition, the flag, and ``compensated``."""
         self.elapsed += dt
-        k = 1.0 - math.exp(-dt / c.tau) if c.tau > 0 else 1.0
-        ep, xt = self._ep, self._xt
-        for i in range(3):  # first-order low-pass on the vectors, then the norms
-            ep[i] += k * (float(e_p[i]) - ep[i])
-            xt[i] += k * (float(x_tilde[i]) - xt[i])
-        self.ep_f = math.sqrt(ep[0] * ep[0] + ep[1] * ep[1] + ep[2] * ep[2])
-        self.xt_f = math.sqrt(xt[0] * xt[0] + xt[1] * xt[1] + xt[2] * xt[2])
-        if F_hat is not None:
-            fh = self._fh
-            for i in range(3):
-                fh[i] += k * (float(F_hat[i]) - fh[i])
-            self.fh_f = math.sqrt(fh[0] * fh[0] + fh[1] * fh[1] + fh[2] * fh[2])
-        if not self.armed:
+        if self.elapsed < self.cfg.warmup - 1e-9:  # not armed
             return self.flag
-        th = self.thresholds
-        self.evidence = r > th["r"]
-        self.attack = self._attack.update(dt, self.evidence)
-        uio = self._uio.update(dt, self.xt_f > th["eps_x"])
-        track = self._track.update(dt, self.ep_f > th["eps"] and (F_hat is None or self.fh_f > th["f"]))
+        self.evidence = evidence
+        self.attack = self._attack.update(dt, evidence)
+        uio = self._uio.update(dt, uio)
+        track = self._track.update(dt, track)
         self.aud = uio or (track and not self.attack)
         if self.attack:
             self.flag = AUD_AND_ATTACK if uio else ATTACK
         else:
             self.flag = AUD if self.aud else SAFE
-        self.compensated = bool(self.attack and compensating and self.ep_f <= th["eps"])
+        self.compensated = bool(self.attack and compensating and near)
         return self.flag
 
+    def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool, F_hat=None) -> int:
+        """One sample: ``conditions`` and ``decide``."""
+        a = np.asarray
+        return self.decide(dt, *self.conditions(dt, a(e_p, float), a(x_tilde, float), float(r),
+                                                None if F_hat is None else a(F_hat, float)), compensating)
 
-def _ema(x, y0, a: float, k: float, block: int = 64):
-    """y_k = a y_k-1 + k x_k for the rows of x, from y0: closed form within blocks
-    (y_k = a^k (y0 + sum_j k a^-j x_j)), blocks short enough that a^-block stays finite."""
-    import numpy as np
+    def run(self, dt: float, e_p, x_tilde, r, F_hat=None, compensating=False) -> list:
+        """``update`` for rows of samples every ``dt`` (the same filters on the rows, the
+        same decisions in order): the flags."""
+        a = np.asarray
+        ev, uio, track, near = self.conditions(dt, a(e_p, float), a(x_tilde, float), a(r, float),
+                                               None if F_hat is None else a(F_hat, float))
+        return [self.decide(dt, *c, compensating) for c in zip(ev, uio, track, near)]
 
-    n = x.shape[0]
+
+EMA_BLOCK = 64
+
+
+def ema_weights(k: float, block: int) -> tuple:
+    """The closed form of y_j = (1 - k) y_j-1 + k x_j over a block of ``block`` samples:
+    y_j = a^j y_0 + sum_i<=j k a^(j-i) x_i (a = 1 - k), as the weights W (lower
+    triangular, W_ji = k a^(j-i)) and P (P_j = a^j), j, i = 1..block."""
+    a = 1.0 - k
+    j = np.arange(block, dtype=float)
+    d = j[:, None] - j[None, :]
+    W = np.where(d >= 0, k * a ** np.maximum(d, 0.0), 0.0)
+    return W, a ** (j + 1.0)
+
+
+def ema(x: np.ndarray, y0: np.ndarray, k: float, a: float, W, P) -> np.ndarray:
+    """The first-order low-pass y_j = y_j-1 + k (x_j - y_j-1) = a y_j-1 + k x_j (a = 1 - k)
+    from y0: one step for one sample (x and y0 lists of floats), or rows block by block
+    in the closed form (``ema_weights``)."""
+    if isinstance(x, list):
+        return [y + k * (v - y) for v, y in zip(x, y0)]
+    b = P.shape[0]
+    m = x.shape[0]
     out = np.empty_like(x)
     y = y0
-    step = block if a <= 0 or -math.log(a) * block < 600 else max(1, int(600 / -math.log(a)))
-    for s in range(0, n, step):
-        xs = x[s:s + step]
-        m = xs.shape[0]
-        if a <= 0:
-            out[s:s + m] = k * xs
-            y = out[s + m - 1]
-            continue
-        j = np.arange(1, m + 1, dtype=float)[:, None]
-        inv = a ** -j
-        out[s:s + m] = a ** j * (y + np.cumsum(k * xs * inv, axis=0))
-        y = out[s + m - 1]
+    for s in range(0, m, b):
+        n = min(b, m - s)
+        out[s:s + n] = W[:n, :n] @ x[s:s + n] + P[:n, None] * y
+        y = out[s + n - 1]
     return out

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .linalg import expm
+from .linalg import columns, expm
 
 
 def axis_model(wn: float, zeta: float, omega: float = 0.0, attitude: bool = False):
@@ -191,47 +191,28 @@ def dare_filter(phi: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray,
     return 0.5 * (H + H.T)
 
 
-def attitude_accel(attitude, rates, vertical_accel: float, gravity: float = 9.80665):
+def attitude_accel(att, vertical_accel, gravity: float = 9.80665):
     """Achieved horizontal acceleration and its rate from ATTITUDE (NED, ZYX Euler).
+
+    ``att`` = (roll, pitch, yaw, p, q, r): one sample (a sequence of six) with a float
+    ``vertical_accel``, or rows (m x 6) with an array of m.  Returns (a_x, a_y, a_x',
+    a_y'), floats or arrays of m.
 
     The thrust points along -b3 = -R e3; with T the specific thrust, the vertical
     balance T b3_z = g - a_z gives T, and a_h = -T b3_h.  b3' = R (w x e3) =
     R[:, 0] q - R[:, 1] p with body rates (p, q, r).  The thrust's own rate is
     neglected (it is small while the guard keeps the vertical command steady).
-    Returns (a, a') as 3-vectors with zero vertical entries.
     """
-    ph, th, ps = float(attitude[0]), float(attitude[1]), float(attitude[2])
-    p, q = float(rates[0]), float(rates[1])
-    cph, sph = math.cos(ph), math.sin(ph)
-    cth, sth = math.cos(th), math.sin(th)
-    cps, sps = math.cos(ps), math.sin(ps)
+    xp, (ph, th, ps, p, q, _) = columns(att)
+    cph, sph, cth, sth, cps, sps = xp.cos(ph), xp.sin(ph), xp.cos(th), xp.sin(th), xp.cos(ps), xp.sin(ps)
     # columns of R = Rz(psi) Ry(theta) Rx(phi)
-    r0 = (cps * cth, sps * cth, -sth)
-    r1 = (cps * sth * sph - sps * cph, sps * sth * sph + cps * cph, cth * sph)
-    b3 = (cps * sth * cph + sps * sph, sps * sth * cph - cps * sph, cth * cph)
-    b3d = (r0[0] * q - r1[0] * p, r0[1] * q - r1[1] * p, r0[2] * q - r1[2] * p)
-    bz = max(b3[2], 0.1)
+    r00, r10, r20 = cps * cth, sps * cth, -sth
+    r01, r11 = cps * sth * sph - sps * cph, sps * sth * sph + cps * cph
+    b0, b1, b2 = cps * sth * cph + sps * sph, sps * sth * cph - cps * sph, cth * cph
+    d0, d1, d2 = r00 * q - r01 * p, r10 * q - r11 * p, r20 * q - (cth * sph) * p  # b3'
+    bz = xp.maximum(b2, 0.1)
     g_az = gravity - vertical_accel
     T = g_az / bz
-    a = np.array((-T * b3[0], -T * b3[1], 0.0))
     # d/dt (b3_h / b3_z) = (b3d_h b3_z - b3_h b3d_z) / b3_z^2
     k = g_az / (bz * bz)
-    ad = np.array((-k * (b3d[0] * bz - b3[0] * b3d[2]), -k * (b3d[1] * bz - b3[1] * b3d[2]), 0.0))
-    return a, ad
-
-
-def attitude_accel_many(att: np.ndarray, vertical_accel: np.ndarray, gravity: float = 9.80665):
-    """``attitude_accel`` for N samples at once: att (N x 6) = (roll, pitch, yaw, p, q, r)."""
-    ph, th, ps, p, q = att[:, 0], att[:, 1], att[:, 2], att[:, 3], att[:, 4]
-    cph, sph, cth, sth, cps, sps = np.cos(ph), np.sin(ph), np.cos(th), np.sin(th), np.cos(ps), np.sin(ps)
-    r00, r10, r20 = cps * cth, sps * cth, -sth
-    r01, r11, r21 = cps * sth * sph - sps * cph, sps * sth * sph + cps * cph, cth * sph
-    b0, b1, b2 = cps * sth * cph + sps * sph, sps * sth * cph - cps * sph, cth * cph
-    d0, d1, d2 = r00 * q - r01 * p, r10 * q - r11 * p, r20 * q - r21 * p
-    bz = np.maximum(b2, 0.1)
-    g_az = gravity - vertical_accel
-    T = g_az / bz
-    k = g_az / (bz * bz)
-    a = np.stack([-T * b0, -T * b1], axis=1)
-    ad = np.stack([-k * (d0 * bz - b0 * d2), -k * (d1 * bz - b1 * d2)], axis=1)
-    return a, ad
+    return -T * b0, -T * b1, -k * (d0 * bz - b0 * d2), -k * (d1 * bz - b1 * d2)

@@ -8,13 +8,77 @@
   irregular step h, with w interpolated linearly between samples (first-order
   hold), and caches the result per step length: telemetry steps are quantised to
   the vehicle's millisecond clock, so a flight sees only a handful of distinct h.
+* ``columns`` lets an elementwise formula be written once for one sample and for
+  rows of samples (the engine's live step and its batch path, batch.py).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import numpy as np
+
+
+class Scalar:
+    """numpy's elementwise functions for one sample held as Python floats, where numpy's
+    per-call overhead would cost ~10x the arithmetic (the engine's forwarding thread)."""
+
+    cos, sin, sqrt, hypot = math.cos, math.sin, math.sqrt, math.hypot
+    maximum, minimum = max, min
+
+    @staticmethod
+    def where(cond, a, b):
+        return a if cond else b
+
+    @staticmethod
+    def stack(cols):
+        return np.array(cols)
+
+    @staticmethod
+    def col(a):
+        return a
+
+    @staticmethod
+    def out(a):
+        return a
+
+
+class Rows:
+    """The same functions on rows of samples (arrays of m)."""
+
+    cos, sin, sqrt, hypot = np.cos, np.sin, np.sqrt, np.hypot
+    maximum, minimum, where = np.maximum, np.minimum, np.where
+
+    @staticmethod
+    def stack(cols):
+        return np.stack(cols, axis=-1)
+
+    @staticmethod
+    def col(a):
+        """A per-sample value as a column, to scale rows."""
+        return a[:, None]
+
+    @staticmethod
+    def out(a):
+        """A per-sample value as the state machines take it (a list)."""
+        return a.tolist()
+
+
+def norm3(a):
+    """|a| of 3-vectors (the last axis): a float for one sample (1-D), an array of m for rows."""
+    xp, (x, y, z) = columns(a)
+    return xp.sqrt(x * x + y * y + z * z)
+
+
+def columns(a):
+    """``(xp, cols)``: the columns of ``a`` and the functions to compute with them, so that
+    an elementwise formula is written once.  One sample (a 1-D array or a sequence):
+    Python floats and ``Scalar``; rows (m x k): arrays of m and ``Rows``.
+    ``xp.stack(cols)`` puts computed columns back together as (k,) or (m, k)."""
+    if isinstance(a, np.ndarray):
+        return (Scalar, a.tolist()) if a.ndim == 1 else (Rows, list(a.T))
+    return Scalar, (a if isinstance(a, list) else [float(c) for c in a])
 
 
 class ShapeError(ValueError):

@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from .linalg import ShapeError, as_matrix, as_vector
+from .linalg import Scalar, ShapeError, as_matrix, as_vector, columns
 
 I3 = np.eye(3)
 Z3 = np.zeros((3, 3))
@@ -162,14 +162,10 @@ class VehicleModel:
 
     def control(self, x: np.ndarray, ref: Reference) -> np.ndarray:
         """Eq. 5: the acceleration the vehicle commands for state ``x`` tracking ``ref``."""
-        p, v = x[:3], x[3:]
-        if ref.position is not None:
-            return -self.kp * (p - ref.position) - self.kv * (v - ref.v()) + ref.a()
-        if ref.velocity is not None:
-            return -self.kv * (v - ref.velocity) + ref.a()
-        if ref.acceleration is not None:
-            return ref.acceleration.copy()
-        return -self.kv * v
+        t = self.__dict__.get("_terms")
+        if t is None or t.kp is not self.kp or t.kv is not self.kv:
+            t = self._terms = ControlTerms(self.kp, self.kv)
+        return control(x, t.of(ref))
 
     def attack_effect(self, ref: Reference, dp, dv=None, da=None) -> np.ndarray:
         """F_a (an acceleration) produced by tampering ``ref`` by (dp, dv, da).
@@ -213,6 +209,62 @@ def lag_model(lag: ResponseLag):
     return axes, M, N, C, D
 
 
+def feedback(kp, kv, has_p, has_v, has_a):
+    """Which loops of Eq. 5 run for a setpoint with these fields (bool arrays), as the
+    gains that multiply p - p_sp and v - v_sp: PX4's meaning of absent fields (see
+    ``Reference``).  With a position both loops run (an absent velocity is 0); with a
+    velocity alone the velocity loop; with an acceleration alone neither (open loop);
+    with nothing the velocity loop on 0 (brake)."""
+    kp_on = has_p
+    kv_on = has_p | has_v | ~has_a
+    return np.where(kp_on, -kp, 0.0), np.where(kv_on, kv, 0.0)
+
+
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+
+
+class ControlTerms:
+    """Eq. 5's terms for each setpoint: (-kp or 0, p_sp or 0, kv or 0, v_sp or 0, a_sp or 0,
+    1 or 0 for "has a position"), for one Reference (``of``) or for a table of them
+    (``rows``), so that ``control`` evaluates Eq. 5 with one formula on one sample or on
+    many.  The gains come from ``feedback`` for the eight field combinations."""
+
+    def __init__(self, kp, kv):
+        self.kp, self.kv = kp, kv
+        combo = np.arange(8)[:, None]  # 4 has_p + 2 has_v + has_a
+        self.nkp, self.kvm = feedback(np.asarray(kp, float), np.asarray(kv, float),
+                                      (combo & 4) > 0, (combo & 2) > 0, (combo & 1) > 0)
+        self.nkp.flags.writeable = self.kvm.flags.writeable = False
+
+    def of(self, ref: "Reference") -> tuple:
+        p, v, a = ref.position, ref.velocity, ref.acceleration
+        c = (4 if p is not None else 0) + (2 if v is not None else 0) + (1 if a is not None else 0)
+        return (self.nkp[c], _ZERO3 if p is None else p, self.kvm[c], _ZERO3 if v is None else v,
+                _ZERO3 if a is None else a, 0.0 if p is None else 1.0)
+
+    def rows(self, P: np.ndarray, V: np.ndarray, A: np.ndarray) -> tuple:
+        """The terms of a table of setpoints (r x 3 each, rows of NaN where absent)."""
+        hp, hv, ha = ~np.isnan(P[:, 0]), ~np.isnan(V[:, 0]), ~np.isnan(A[:, 0])
+        c = 4 * hp + 2 * hv + ha
+        z = lambda X, h: np.where(h[:, None], X, 0.0)  # noqa: E731
+        return self.nkp[c], z(P, hp), self.kvm[c], z(V, hv), z(A, ha), hp.astype(float)[:, None]
+
+
+def control(x: np.ndarray, terms: tuple) -> np.ndarray:
+    """Eq. 5 for one state (6,) or rows of states (m, 6) and their setpoints' terms
+    (``ControlTerms``): u = -kp (p - p_sp) - kv (v - v_sp) + a_sp, with the loops the
+    setpoint's fields select (``feedback``)."""
+    nkp, p_sp, kv, v_sp, a_sp = terms[:5]
+    # u = -kp (p - p_sp) - kv (v - v_sp) + a_sp   (5)
+    return nkp * (x[..., :3] - p_sp) - kv * (x[..., 3:] - v_sp) + a_sp
+
+
+def position_error(x: np.ndarray, terms: tuple) -> np.ndarray:
+    """e_p = p - p_sp where the setpoint has a position, else 0 (Eq. 28's tracking error)."""
+    return (x[..., :3] - terms[1]) * terms[5]
+
+
 @dataclass(frozen=True)
 class Envelope:
     """What the vehicle can achieve: the autopilot's tilt limit and its thrust range.
@@ -230,18 +282,32 @@ class Envelope:
 
     def clip(self, a: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
         """``a`` itself when the vehicle can follow it, else a clipped copy."""
-        az = float(a[2])
-        azc = min(max(az, self.az_min), self.az_max)
-        h = math.hypot(float(a[0]), float(a[1]))
-        lim = (gravity - azc) * self._tan
-        if azc == az and (h <= lim or lim <= 0):
-            return a
-        out = np.array(a, dtype=float)
-        out[2] = azc
-        if h > lim > 0:
-            out[:2] *= lim / h
-        return out
+        e = self.excess(a, gravity)
+        return a if e is None or not e.any() else a - e
+
+    def excess(self, net: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
+        """What the vehicle cannot follow of the command ``net``, net - sat(net): on one
+        command (3,) or on rows (m, 3); zero where the vehicle follows it exactly, and
+        None for one command it follows (the engine's clip test, and the correction it
+        feeds its estimators).
+
+        The vertical demand is clamped to [az_min, az_max]; the horizontal one is scaled
+        down to the tilt limit, |a_h| <= (g - a_z) tan(max_tilt), keeping its direction.
+        """
+        xp, (ax, ay, az) = columns(net)
+        azc = xp.minimum(xp.maximum(az, self.az_min), self.az_max)
+        lim = (gravity - azc) * self.tan_tilt
+        h = xp.hypot(ax, ay)
+        tilt = (h > lim) & (lim > 0)
+        if xp is Scalar and not tilt and azc == az:
+            return None
+        s = xp.where(tilt, lim, 1.0) / xp.where(tilt, h, 1.0)  # lim / h where the limit cuts, else 1
+        return xp.stack([ax - ax * s, ay - ay * s, az - azc])
 
     @property
-    def _tan(self) -> float:
-        return math.tan(self.max_tilt)
+    def tan_tilt(self) -> float:
+        t = self.__dict__.get("_tan")
+        if t is None:
+            t = math.tan(self.max_tilt)
+            object.__setattr__(self, "_tan", t)
+        return t

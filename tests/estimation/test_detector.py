@@ -87,7 +87,7 @@ def test_a_tracking_error_the_vehicle_was_told_to_make_is_not_an_aud():
     F = np.zeros((40, 3))
     F[10, 0] = 0.5
     F[20:, 1] = 0.3
-    f2, _, _, _ = d2.update_many(0.02, np.tile(big, (40, 1)), np.zeros((40, 6)), -np.ones(40), F)
+    f2 = d2.run(0.02, np.tile(big, (40, 1)), np.zeros((40, 6)), -np.ones(40), F)
     d3 = Detector(DetectorConfig(warmup=0.0), kp_min=6.0)
     f3 = [d3.update(0.02, big, Z6, -1.0, False, F[k]) for k in range(40)]
     assert list(f2) == f3 and f3[-1] == AUD and f3[15] == SAFE

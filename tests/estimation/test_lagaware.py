@@ -21,8 +21,8 @@ def test_attitude_gives_the_achieved_acceleration():
             pl.set_setpoint(Setpoint(acceleration=tuple(rng.uniform(-4, 4, 3))))
         pl.step(0.002)
         s = pl.state
-        a, _ = attitude_accel(s.attitude, s.rates, s.acceleration[2])
-        np.testing.assert_allclose(a[:2], s.acceleration[:2], atol=1e-9)
+        ax, ay, _, _ = attitude_accel((*s.attitude, *s.rates), s.acceleration[2])
+        np.testing.assert_allclose([ax, ay], s.acceleration[:2], atol=1e-9)
 
 
 @pytest.mark.parametrize("dt,rows", [(0.02, 2), (0.02, 4), (0.1, 4)])

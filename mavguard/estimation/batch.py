@@ -1,0 +1,199 @@
+"""The batch path: ``Engine.run_log`` evaluates the chain on runs of samples as arrays.
+
+Between the events that make the chain nonlinear -- the envelope clipping, the step
+length changing, the attitude appearing or going, a restart -- the chain is one
+linear time-invariant recursion driven by known inputs (the samples and the setpoints
+in force), so a run of samples is computed with its inputs, commands and outputs as
+rows: the same functions ``Engine.step`` evaluates on one sample (Eq. 5 in
+model.control, the stacked system's ``advance``, ``Engine.conclude``), one matrix
+product per sample where the recursion is sequential, and the same state machines
+(``Engine.decide``) one sample at a time.  Anything else goes through ``step`` as
+usual, from the exact state before it.  Only the bookkeeping lives here: which
+samples make a run, the setpoints in force over each step (the queue rule of
+``engine.take``), the references as a table, and the engine's state after the run.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from .calllog import RESTART, CallLog
+from .engine import Engine, RunResult, in_force_or, take
+from .model import Reference, control, position_error
+
+
+class RefTable:
+    """A CallLog's references as a table of Eq. 5's terms (``ControlTerms.rows``), plus
+    any Reference the engine already held (appended on first sight)."""
+
+    def __init__(self, log: CallLog, engine: Engine):
+        self.log, self.terms = log, engine.terms
+        self.P, self.V, self.A = log.ref_p, log.ref_v, log.ref_a
+        self._ids = {id(r): i for i, r in log._refs.items()}
+        self._extra: dict[int, Reference] = {}
+        self._prepare()
+
+    def _prepare(self) -> None:
+        self.rows = self.terms.rows(self.P, self.V, self.A)
+
+    def ref(self, i: int) -> Reference:
+        r = self._extra.get(i)
+        if r is None:
+            r = self.log.reference(i)
+            self._ids[id(r)] = i
+        return r
+
+    def index(self, ref: Optional[Reference]) -> Optional[int]:
+        """The row of ``ref`` (by identity), appended if it is not in the log."""
+        if ref is None:
+            return None
+        i = self._ids.get(id(ref))
+        if i is None:
+            row = lambda x: np.full((1, 3), np.nan) if x is None else np.asarray(x, float)[None, :]  # noqa: E731
+            i = self.P.shape[0]
+            self.P = np.vstack([self.P, row(ref.position)])
+            self.V = np.vstack([self.V, row(ref.velocity)])
+            self.A = np.vstack([self.A, row(ref.acceleration)])
+            self._prepare()
+            self._ids[id(ref)] = i
+            self._extra[i] = ref
+        return i
+
+    def at(self, rows: np.ndarray) -> tuple:
+        """The terms of Eq. 5 for each sample's setpoint row."""
+        return tuple(a[rows] for a in self.rows)
+
+
+def run_log(engine: Engine, log: CallLog) -> RunResult:
+    """``Engine.run_log``: the calls of ``log`` in order, runs of samples as arrays."""
+    log.check()
+    m = len(log)
+    res = RunResult.empty(m)
+    tab = RefTable(log, engine)
+    X6 = np.hstack([log.p, log.v]) if m else np.zeros((0, 6))
+    T = log.t.tolist()
+    # plain lists: the per-sample loops below index them one element at a time
+    evb, evr, evt = log.ev_before.tolist(), log.ev_ref.tolist(), log.ev_t.tolist()
+    lists = (T, evb, evr, evt, (~np.isnan(log.att[:, 0])).tolist() if m else [], log.ref.tolist())
+    e, ne = 0, len(evt)
+    k, hold = 0, 0
+    while True:
+        while e < ne and evb[e] == k:  # the calls before sample k
+            i = evr[e]
+            if i == RESTART:
+                engine.restart()
+            else:
+                te = evt[e]
+                engine.forwarded(tab.ref(i), None if te != te else te)
+            e += 1
+        if k >= m:
+            break
+        j = k
+        if hold <= 0 and engine.t is not None and engine._w is not None:
+            j, e, stopped = _run(engine, log, tab, X6, lists, k, e, res)
+            if j < m and stopped:
+                hold = engine.FAST_MIN
+        if j == k:
+            res.put(k, engine.step(T[k], X6[k, :3], X6[k, 3:], tab.ref(lists[5][k]), log.attitude(k)))
+            j = k + 1
+            hold -= 1
+        k = j
+    return res
+
+
+def _run(engine: Engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) -> tuple:
+    """A run of samples from ``k0`` on (the calls before ``k0`` are made): the next sample
+    index, the next call index, and whether something other than the run's length ended
+    it (a clip, a change of step length)."""
+    cfg = engine.cfg
+    T, evb, evr, evt, with_att, R_all = lists
+    t_prev = engine.t
+    dt = T[k0] - t_prev
+    if not 0 < dt <= cfg.max_gap:
+        return k0, e0, True
+    key = int(round(dt * 1e6))
+    has_att = with_att[k0]
+    # the steps of the run, and for each the setpoint in force over it (the last one
+    # sent up to its middle, as step() takes them off the queue) at its start and end
+    ne, n_all = len(evt), len(T)
+    pending = [(te, tab.index(f)) for te, f in engine._events]
+    fwd = tab.index(engine.fwd)
+    gcs_prev = tab.index(engine._ref_prev)
+    starts, ends, snaps = [], [], []
+    e, k, t_last = e0, k0, t_prev
+    while k < n_all and k - k0 < engine.FAST_MAX:
+        e1 = e
+        if k > k0:
+            while e1 < ne and evb[e1] == k and evr[e1] != RESTART:
+                e1 += 1
+            if e1 < ne and evb[e1] == k:
+                break  # a restart before sample k: step() handles it
+        tk = T[k]
+        if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
+            break
+        for q in range(e, e1):
+            te = evt[q]
+            pending.append((t_last if te != te else te, evr[q]))
+        mid = t_last + 0.5 * (tk - t_last)  # the arithmetic of step(), to the last bit
+        if pending:
+            fwd, pending = take(pending, mid, fwd)
+        gcs = R_all[k]
+        starts.append(in_force_or(fwd, gcs_prev))
+        ends.append(in_force_or(fwd, gcs))
+        snaps.append((fwd, tuple(pending), e1))
+        gcs_prev = gcs
+        e, t_last = e1, tk
+        k += 1
+    m = len(ends)
+    if m < engine.FAST_MIN:
+        return k0, e0, True
+    Xm = X6[k0:k0 + m]
+    if not np.all(np.isfinite(Xm)):
+        return k0, e0, True
+    R = log.ref[k0:k0 + m]
+    Xprev = np.vstack([engine._x[None, :], Xm[:-1]])  # the state at the start of each step
+    rt = tab.at(R)
+    U0 = control(Xm, rt)  # what the GCS's setpoints command   (5)
+    UF = control(Xm, tab.at(np.array(ends)))  # the setpoint in force, at the end of each step
+    UA = control(Xprev, tab.at(np.array(starts)))  # and at its start
+    W = np.empty((m, 13))
+    W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
+    Wp = np.empty((m, 13))
+    Wp[0] = engine._w
+    Wp[1:] = W[:-1]
+    Wp[:, 6:9] = UA
+    Xs, Fh = engine.sys.advance(engine.X, key * 1e-6, Wp, W, log.att[k0:k0 + m] if has_att else None)
+    # the envelope: the run ends before the first sample whose command (at the start or
+    # the end of its step) the vehicle would clip; step() then feeds the estimators the
+    # clipped command (Engine._expected)
+    stop = m
+    env = cfg.envelope
+    if env is not None:
+        Fprev = np.vstack([engine.F_hat[None, :], Fh[:-1]])  # both ends use F_hat of the step before
+        bad = env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
+        if bad.any():
+            stop = int(np.argmax(bad))
+    if stop == 0:
+        return k0, e0, True
+    m = stop
+    Xm, Xs, Fh, U0 = Xm[:m], Xs[:m], Fh[:m], U0[:m]
+    Tr = log.t[k0:k0 + m]
+    dts = np.diff(np.concatenate([[t_prev], Tr])).tolist()  # the measured steps, as step() takes them
+    EP = position_error(Xm, tuple(a[:m] for a in rt))
+    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Fh, U0, EP)
+    res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo],
+                 sig)
+    q = m - 1
+    engine.X = Xs[q].copy()
+    engine.t, engine.F_hat = float(Tr[q]), Fh[q]
+    engine._w, engine._x = W[q].copy(), Xm[q].copy()
+    engine._ref_prev = tab.ref(int(R[q]))
+    engine._terms_prev = engine.terms.of(engine._ref_prev)
+    # the setpoints the queue held after the last step: what step() would have left there
+    f, pend, e_next = snaps[q]
+    engine.fwd = None if f is None else tab.ref(f)
+    engine._events = [(te, tab.ref(i)) for te, i in pend]
+    engine.last = res.output(k0 + q)
+    return k0 + m, e_next, stop < len(ends)
