@@ -129,9 +129,10 @@ def main(argv=None) -> int:
     gc.disable()
     t0 = time.perf_counter()
     info, stream = events(str(path))
-    evs = list(stream)
+    batches = list(stream)
+    evs = [e for b in batches for e in b]
     t1 = time.perf_counter()
-    calls, _ = guard_calls(iter(evs))
+    calls, _ = guard_calls(iter(batches))
     t2 = time.perf_counter()
     logs = {s: vc.log for s, vc in calls.items()}
     t3 = time.perf_counter()

@@ -37,6 +37,9 @@ FORWARDED = "forwarded"  # the tag of a forwarded report in the list form (engin
 RESTART = -1  # ev_ref of a restart
 
 
+_NAN6 = (np.nan,) * 6  # the attitude row of a sample without one
+
+
 def _row(x) -> np.ndarray:
     return np.full(3, np.nan) if x is None else np.asarray(x, dtype=float)
 
@@ -107,7 +110,9 @@ class CallLog:
                 rows.append(ref)
             return i
 
+        # the rows as they come (tuples or arrays), converted by one np.array per column
         t, p, v, att, ref, ev_t, ev_ref, ev_before = [], [], [], [], [], [], [], []
+        no_att = _NAN6
         for c in calls:
             if c is None:
                 ev_t.append(np.nan)
@@ -119,17 +124,19 @@ class CallLog:
                 ev_ref.append(ref_index(c[1]))
                 ev_before.append(len(t))
             else:
-                t.append(float(c[0]))
-                p.append(np.asarray(c[1], dtype=float))
-                v.append(np.asarray(c[2], dtype=float))
-                att.append(np.full(6, np.nan) if c[4] is None else np.asarray(c[4][:6], dtype=float))
+                t.append(c[0])
+                p.append(c[1])
+                v.append(c[2])
+                a = c[4]
+                att.append(no_att if a is None else a[:6])
                 ref.append(ref_index(c[3]))
         log = cls(np.array([_row(r.position) for r in rows]).reshape(-1, 3),
                   np.array([_row(r.velocity) for r in rows]).reshape(-1, 3),
                   np.array([_row(r.acceleration) for r in rows]).reshape(-1, 3),
                   np.array([np.nan if r.yaw is None else float(r.yaw) for r in rows]),
-                  np.array(t, dtype=float), np.array(p).reshape(-1, 3), np.array(v).reshape(-1, 3),
-                  np.array(att).reshape(-1, 6), np.array(ref, dtype=np.int64),
+                  np.array(t, dtype=float), np.array(p, dtype=float).reshape(-1, 3),
+                  np.array(v, dtype=float).reshape(-1, 3),
+                  np.array(att, dtype=float).reshape(-1, 6), np.array(ref, dtype=np.int64),
                   np.array(ev_t, dtype=float), np.array(ev_ref, dtype=np.int64),
                   np.array(ev_before, dtype=np.int64))
         log._refs = {i: r for i, r in enumerate(rows)}

@@ -339,12 +339,12 @@ class Guard:
         t_start = self.busy_since = self.clock()
         self._in_batch = True
         counters = self.counters
+        counters["entries"] += len(batch)
         try:
             if self._notices:
                 self.flush_notices()
             on_event_clock = self._on_event_clock
             for ev in batch:
-                counters["entries"] += 1
                 wall = ev.wall
                 if on_event_clock:
                     self._event_wall = wall
@@ -492,6 +492,8 @@ class Guard:
         if tel is None:
             tel = self._telemetry(dg.items)
         wall = dg.wall
+        verify = self.verifier is not None
+        state_hooks = self._hooks["state"]
         for tm in tel:
             mid, msg, sysid = tm.msgid, tm.msg, tm.sysid
             if mid == MSG_HEARTBEAT:
@@ -500,7 +502,7 @@ class Guard:
                 v = self.vehicle(sysid)
                 if v is None or (v.compid is not None and tm.compid != v.compid):
                     continue
-                if not self._verified(tm.frame, v):
+                if verify and not self._verified(tm.frame, v):
                     continue
                 v.compid = tm.compid
                 v.autopilot, v.mav_type = msg.autopilot, msg.type
@@ -518,7 +520,7 @@ class Guard:
                     continue
             if v.compid is not None and tm.compid != v.compid:
                 continue  # another component's (a gimbal's ATTITUDE ...)
-            if not self._verified(tm.frame, v):
+            if verify and not self._verified(tm.frame, v):
                 continue
             t = msg.time_boot_ms / 1000.0
             if mid == MSG_ATTITUDE:
@@ -547,7 +549,8 @@ class Guard:
             v.clock.update(t, wall)
             if v.ref is not None and v.ref_t is None:
                 v.ref_t = t  # a setpoint that came before the vehicle clock was known
-            self.dispatch("state", v, msg, wall)
+            if state_hooks:
+                self.dispatch("state", v, msg, wall)
             if sysid in self._waiting:
                 self._dispatch_sample(sysid)  # the previous sample: on what it has
             self._waiting[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,

@@ -16,7 +16,6 @@ from __future__ import annotations
 import gc
 import time
 from dataclasses import dataclass, field
-from itertools import islice
 from typing import Callable, Optional
 
 import numpy as np
@@ -145,8 +144,8 @@ def guard_pass(path: str, use_attitude: bool = True,
 
 
 def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
-    """Guard events (in arrival order) through the guard and the detect stage: the engine
-    calls it made per vehicle (sysid -> VehicleCalls) and the guard's events."""
+    """Batches of guard events (in arrival order) through the guard and the detect stage:
+    the engine calls it made per vehicle (sysid -> VehicleCalls) and the guard's events."""
     estimators = Estimators(_Collect, "monitor")
     ev = _Events()
     # on the events' clock: every deadline (a sample waiting for its ATTITUDE) is met
@@ -159,10 +158,7 @@ def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
     collecting = gc.isenabled()
     gc.disable()
     try:
-        while True:
-            batch = list(islice(stream, 4096))
-            if not batch:
-                break
+        for batch in stream:
             process(batch)
     finally:
         if collecting:

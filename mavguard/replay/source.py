@@ -49,13 +49,14 @@ from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, Vehi
 from ..proxy.guard import VEHICLE_INTEREST
 from ..recording.tlog import TLOG_TIME_MAX_US, check_record
 
-__all__ = ["ReplayError", "SourceInfo", "detect_format", "events", "mcap_metadata", "GUARD_IDENTITY"]
+__all__ = ["ReplayError", "SourceInfo", "batched", "detect_format", "events", "mcap_metadata", "GUARD_IDENTITY"]
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SETPOINT = SetPositionTargetLocalNed.MSG_ID
 #: who the guard is on the vehicle link (GuardOptions' defaults: the recording's own
 #: identity when the MCAP metadata names it)
 GUARD_IDENTITY = (255, 191)
+BATCH = 4096  # events handed to the guard at a time
 
 
 class ReplayError(ValueError):
@@ -112,12 +113,25 @@ def _items(info: SourceInfo, raw: bytes) -> list:
 
 
 def events(path: str, progress: Optional[Callable[[int], None]] = None) -> tuple[SourceInfo, Iterator]:
-    """(info, iterator of guard events).  ``info`` fills in as the iterator runs; a
-    broken file ends the iterator after its last good record and sets ``info.error``."""
+    """(info, iterator of batches of guard events, in arrival order).  ``info`` fills in as
+    the iterator runs; a broken file ends the iterator after its last good record and sets
+    ``info.error``."""
     fmt = detect_format(path)
     info = SourceInfo(os.fspath(path), fmt, os.path.getsize(path))
-    gen = _tlog(info, progress) if fmt == "tlog" else _mcap(info, progress)
+    gen = _tlog(info, progress) if fmt == "tlog" else batched(_mcap(info, progress))
     return info, gen
+
+
+def batched(stream: Iterator) -> Iterator[list]:
+    """Events one by one -> lists of up to ``BATCH`` of them, in order."""
+    batch = []
+    for e in stream:
+        batch.append(e)
+        if len(batch) >= BATCH:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
 
 
 def _stamp(info: SourceInfo, wall: float) -> None:
@@ -209,25 +223,28 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
     sent = dict(zip((repl - 1).tolist(), zip([fr.frame(k) for k in repl.tolist()],
                                              fr.decode(repl, SetPositionTargetLocalNed))))
     kind = np.where(sp, np.where(guard_sp, 2, 0), 1)[take].tolist()
-    T = wall[take].tolist()
+    W = wall[take]
+    T, TNS = W.tolist(), (W * 1e9).astype(np.int64).tolist()  # int(w * 1e9), as the live stamps
     signed = fr.signed[take].tolist()
     mid_l, sys_l, comp_l = fr.msgid[take].tolist(), fr.sysid[take].tolist(), fr.compid[take].tolist()
     M = msgs[take].tolist()
     K = take.tolist()
-    step = 4096
-    for j in range(len(K)):
-        w = T[j]
-        kd = kind[j]
-        if kd == 1:
-            yield VehicleDatagram(w, int(w * 1e9), None, [Telemetry(mid_l[j], sys_l[j], comp_l[j], M[j])])
-        elif kd == 0:
-            fw = sent.get(K[j])
-            s = Setpoint(None, M[j], signed[j]) if fw is None else Setpoint(None, M[j], signed[j], *fw)
-            yield GcsDatagram(w, int(w * 1e9), None, [s])
-        else:
-            yield GuardSetpoint(w, int(w * 1e9), M[j])
-        if progress is not None and j % step == 0:
-            progress(int(fr.off[K[j]]))
+    for a in range(0, len(K), BATCH):
+        batch = []
+        add = batch.append
+        for j in range(a, min(a + BATCH, len(K))):
+            kd = kind[j]
+            if kd == 1:
+                add(VehicleDatagram(T[j], TNS[j], None, (Telemetry(mid_l[j], sys_l[j], comp_l[j], M[j]),)))
+            elif kd == 0:
+                fw = sent.get(K[j])
+                s = Setpoint(None, M[j], signed[j]) if fw is None else Setpoint(None, M[j], signed[j], *fw)
+                add(GcsDatagram(T[j], TNS[j], None, [s]))
+            else:
+                add(GuardSetpoint(T[j], TNS[j], M[j]))
+        yield batch
+        if progress is not None:
+            progress(int(fr.off[K[min(a + BATCH, len(K)) - 1]]))
     if progress is not None:
         progress(info.size)
 

@@ -22,7 +22,7 @@ from mavguard.proxy.clock import seconds
 from mavguard.proxy.events import GuardSetpoint, gcs_datagram, vehicle_datagram
 from mavguard.recording import Direction, McapRecorder, TlogWriter, iter_tlog
 from mavguard.replay.run import guard_calls, guard_pass, replay
-from mavguard.replay.source import SETPOINT, ReplayError, SourceInfo, events
+from mavguard.replay.source import SETPOINT, ReplayError, SourceInfo, batched, events
 from mavguard.replay.synth import SynthOptions, write_flight_tlog
 
 FIELDS = ("ref_p", "ref_v", "ref_a", "ref_yaw", "t", "p", "v", "att", "ref", "ev_t", "ev_ref", "ev_before")
@@ -85,7 +85,7 @@ def oracle_events(path):
         if reader.error is not None:
             info.error, info.error_offset = reader.error.reason, reader.error.offset
 
-    return info, gen()
+    return info, batched(gen())
 
 
 def run(info_stream, use_attitude=True):
