@@ -21,6 +21,7 @@ import numpy as np
 
 from .calllog import RESTART, CallLog
 from .engine import Engine, RunResult, in_force_or, take
+from .system import OUT
 from .model import Reference, control, position_error
 
 
@@ -164,7 +165,9 @@ def _run(engine: Engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: in
     Wp[0] = engine._w
     Wp[1:] = W[:-1]
     Wp[:, 6:9] = UA
-    Xs, Fh = engine.sys.advance(engine.X, key * 1e-6, Wp, W, log.att[k0:k0 + m] if has_att else None)
+    Xs = engine.sys.advance(engine.X, key * 1e-6, Wp, W, log.att[k0:k0 + m] if has_att else None)
+    Y = engine.sys.outputs(Xs, W)
+    Fh = Y[:, OUT["F_hat"]]
     # the envelope: the run ends before the first sample whose command (at the start or
     # the end of its step) the vehicle would clip; step() then feeds the estimators the
     # clipped command (Engine._expected)
@@ -178,11 +181,11 @@ def _run(engine: Engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: in
     if stop == 0:
         return k0, e0, True
     m = stop
-    Xm, Xs, Fh, U0 = Xm[:m], Xs[:m], Fh[:m], U0[:m]
+    Xm, Xs, Y, Fh = Xm[:m], Xs[:m], Y[:m], Fh[:m]
     Tr = log.t[k0:k0 + m]
     dts = np.diff(np.concatenate([[t_prev], Tr])).tolist()  # the measured steps, as step() takes them
     EP = position_error(Xm, tuple(a[:m] for a in rt))
-    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Fh, U0, EP)
+    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP)
     res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo],
                  sig)
     q = m - 1

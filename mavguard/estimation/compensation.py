@@ -34,6 +34,10 @@ import numpy as np
 from .equations import integral, ismsc_control, limited, sliding_variable
 
 
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+
+
 class Compensator:
     def __init__(self, mode: str, rho: float, phi: float, u_max: float):
         self.mode = mode
@@ -61,6 +65,7 @@ class Compensator:
             return True
         if not evidence and self.on and not attack:
             self.on = False
+            self.u_c, self.sigma = np.zeros(3), np.zeros(3)
         return False
 
     def apply(self, dt, v: np.ndarray, g: np.ndarray, F_pred: np.ndarray, u_aud, on, start) -> tuple:
@@ -69,10 +74,10 @@ class Compensator:
         the integrand of sigma (u_0 plus the AUD correction), ``dt`` the step lengths
         (a float, or a column (m, 1)).  Leaves the state after the last sample."""
         if v.ndim == 1:
-            u, s = self._stretch(dt, v, g, F_pred, u_aud, start, None) if on else (np.zeros(3), np.zeros(3))
-            self.u_c, self.sigma = u, s
+            if on:  # (off: zero since ``engage`` disengaged, or since the start)
+                self.u_c, self.sigma = self._stretch(dt, v, g, F_pred, u_aud, start, None)
             self.v_prev, self.g_prev = v, g
-            return u, s
+            return self.u_c, self.sigma
         m = v.shape[0]
         uc, sig = np.zeros((m, 3)), np.zeros((m, 3))
         k = 0
@@ -101,9 +106,12 @@ class Compensator:
             v_prev, g_prev = prev if prev is not None else (self.v_prev, self.g_prev)
             self._v0 = v_prev if v_prev is not None else (v if one else v[0])
             self._g_prev = g_prev if g_prev is not None else (g if one else g[0])
-            self._int = np.zeros(3)
+            self._int = _ZERO3
         I = integral(self._int, self._g_prev, g, dt)  # int_t0^t u_0, trapezoid   (38)
         S = sliding_variable(v, self._v0, I)  # (38)
         u = limited(ismsc_control(F_pred, u_aud, S, self.rho, self.phi), self.u_max)  # (39)
-        self._int, self._g_prev = (I, g) if one else (I[-1], g[-1])
+        if one:
+            self._int, self._g_prev = I, g
+        else:
+            self._int, self._g_prev = I[-1], g[-1]
         return u, S

@@ -185,15 +185,17 @@ class Detector:
             self._y[:c] = y[-1].tolist()
         else:
             x = e_p.tolist() + x_tilde.tolist()[:3] + ([] if F_hat is None else F_hat.tolist())
-            y = self._y[:c] = ema(x, self._y[:c], *self._filter_gains(dt, False))
+            y = self._y[:c] = ema(x, self._y[:c], *(self._gains.get(dt) or self._filter_gains(dt, False)))
         xp, f = columns(y)
         ep_f = xp.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
         xt_f = xp.sqrt(f[3] * f[3] + f[4] * f[4] + f[5] * f[5])
         fh_f = xp.sqrt(f[6] * f[6] + f[7] * f[7] + f[8] * f[8]) if c == 9 else None
-        last = (lambda a: float(a[-1])) if rows else (lambda a: a)  # noqa: E731
-        self.ep_f, self.xt_f = last(ep_f), last(xt_f)
-        if fh_f is not None:
-            self.fh_f = last(fh_f)
+        if rows:
+            self.ep_f, self.xt_f = float(ep_f[-1]), float(xt_f[-1])
+            self.fh_f = self.fh_f if fh_f is None else float(fh_f[-1])
+        else:
+            self.ep_f, self.xt_f = ep_f, xt_f
+            self.fh_f = self.fh_f if fh_f is None else fh_f
         return ep_f, xt_f, fh_f
 
     def conditions(self, dt: float, e_p, x_tilde, r, F_hat=None) -> tuple:

@@ -54,12 +54,12 @@ import numpy as np
 from .calllog import FORWARDED, CallLog  # noqa: F401 - FORWARDED: the run() item tag, re-exported
 from .compensation import Compensator
 from .detector import Detector, DetectorConfig
-from .equations import aud_correction, engage_force, interval_residual, kf_predicted, lag_output, uio_error
+from .equations import engage_force, interval_residual, kf_predicted
 from .interval import IntervalObserver
 from .lagaware import AxisModel, LagAwareDesign
 from .model import ControlTerms, Envelope, Reference, VehicleModel, control, position_error
 from .rao import RAO
-from .system import StackedSystem
+from .system import OUT, StackedSystem
 from .uio import UIO
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -185,6 +185,7 @@ class RunResult:
 
 
 _ONE = np.ones(1)  # the constant input of the stacked system
+_F, _XT, _EX, _G, _UA = (OUT[k] for k in ("F_hat", "x_tilde", "excess", "g", "u_aud"))
 
 
 def in_force_or(fwd, gcs):
@@ -238,6 +239,7 @@ class Engine:
         # position rows of R D dd = -(RA - L) x_tilde.  Its correction is kv (RA - L)_p x_tilde.
         self._aud_gainT = (np.ascontiguousarray((m.kv[:, None] * self.uio.M[:3, :]).T)
                            if config.aud_compensation else None)
+        self.sys.output_map(self._aud_gainT, self._engages)
         self.t: Optional[float] = None
         self.F_hat = np.zeros(3)
         self.last: Optional[Output] = None
@@ -343,7 +345,6 @@ class Engine:
             u_fwd = self._expected(x, rt if fwd is None else self.terms.of(fwd))
             w = np.concatenate((x, u_fwd, u_0, _ONE))
             X = self.X = self.sys.initial(x, u_fwd, u_0)
-            F_hat = self.sys.estimate(X, x)
             dt = 0.0
         else:
             dt = t - self.t
@@ -354,27 +355,27 @@ class Engine:
             w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev))
             u_fwd = self._expected(x, in_force_or(ft, rt))
             w = np.concatenate((x, u_fwd, u_0, _ONE))
-            X, F_hat = self.sys.advance(self.X, dt, w0, w, attitude)
-            self.X = X
+            X = self.X = self.sys.advance(self.X, dt, w0, w, attitude)
         self.t = t
-        self.F_hat = F_hat
+        Y = self.sys.outputs(X, w)
+        self.F_hat = F_hat = Y[_F]
         self._w, self._x, self._ref_prev, self._terms_prev = w, x, ref, rt
         e_p = position_error(x, rt)
-        flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, F_hat, u_0, e_p)
+        flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p)
         out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r,
                      X[self.sys.s_up], X[self.sys.s_lo], sigma, restarted)
         self.last = out
         return out
 
-    def conclude(self, dt: float, dts, x, X, F_hat, u_0, e_p) -> tuple:
-        """The outputs, the detector and the compensation after the stacked system has
-        advanced: one sample (1-D arrays; ``dts`` its step length) or rows (a run of
-        steps of length ``dt``; ``dts`` the list of the measured step lengths).
-        Returns the flags, compensated, compensating, x_tilde, r, u_c and sigma (one,
-        or rows)."""
-        s, det, comp = self.sys, self.detector, self.comp
-        x_tilde = uio_error(x, X[..., s.s_uio], s.RT)  # (18)
-        r = interval_residual(x, X[..., s.s_up], X[..., s.s_lo], self.n_bar)  # Property 4
+    def conclude(self, dt: float, dts, x, X, Y, e_p) -> tuple:
+        """The detector and the compensation after the stacked system has advanced (X the
+        states, Y its outputs, ``StackedSystem.outputs``): one sample (1-D arrays; ``dts``
+        its step length) or rows (a run of steps of length ``dt``; ``dts`` the list of
+        the measured step lengths).  Returns the flags, compensated, compensating,
+        x_tilde, r, u_c and sigma (one, or rows)."""
+        det, comp = self.detector, self.comp
+        F_hat, x_tilde = Y[..., _F], Y[..., _XT]
+        r = interval_residual(Y[..., _EX], self.n_bar)  # Property 4
         one = x.ndim == 1
         if one:
             r = float(r)
@@ -388,11 +389,10 @@ class Engine:
                 compd.append(det.compensated)
             m = len(flags)
             return flags, compd, [False] * m, x_tilde, r, np.zeros((m, 3)), np.zeros((m, 3))
-        # the command the guard means the vehicle to follow: the GCS's, through the lag,
-        # plus the AUD correction (integrated into sigma with it, so the ISMSC does not undo it)
-        a0 = lag_output(X[..., s.s_lr], u_0, s.ClT, s.DlT)
-        u_aud = aud_correction(x_tilde, self._aud_gainT) if self._aud_gainT is not None else None
-        g = a0 if u_aud is None else a0 + u_aud
+        # g: the command the guard means the vehicle to follow, the GCS's through the lag
+        # plus the AUD correction u_aud (integrated into sigma with it, so the ISMSC does
+        # not undo it)
+        g, u_aud = Y[..., _G], (Y[..., _UA] if self._aud_gainT is not None else None)
         big = engage_force(F_hat, self._engage_at)
         if one:
             flag, compd, on, start = self.decide(dt, *conds, big)

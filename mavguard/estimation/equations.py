@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .linalg import Rows, Scalar, columns, norm3
+from .linalg import Scalar, columns
 
 
 def recur(X0: np.ndarray, phi: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -54,11 +54,17 @@ def uio_error(x: np.ndarray, z: np.ndarray, RT: np.ndarray) -> np.ndarray:
     return x @ RT - z
 
 
-def interval_residual(x: np.ndarray, upper: np.ndarray, lower: np.ndarray, n_bar: np.ndarray):
-    """How far the measurement lies outside the interval observer's bounds, less the noise
-    bound (r > 0: attack evidence).  A float-like 0-d array for one sample, (m,) for rows."""
+def interval_excess(x: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """How far the measurement lies beyond each bound of the interval observer:
+    [y - xu, xl - y] (12), the linear part of Property 4."""
+    return np.concatenate([x - upper, lower - x], axis=-1)
+
+
+def interval_residual(excess: np.ndarray, n_bar: np.ndarray):
+    """The interval residual from ``interval_excess`` (r > 0: attack evidence): a 0-d
+    array for one sample, (m,) for rows."""
     # r = max{max(y - n - xu), max(xl - y - n)}   (Property 4)
-    return (np.maximum(x - upper, lower - x) - n_bar).max(axis=-1)
+    return (np.maximum(excess[..., :6], excess[..., 6:]) - n_bar).max(axis=-1)
 
 
 def rao_estimate(x: np.ndarray, xi: np.ndarray, GH1T: np.ndarray) -> np.ndarray:
@@ -95,7 +101,8 @@ def engage_force(F_hat: np.ndarray, threshold: tuple):
     """|F_hat| beyond the engage threshold on some axis: compensation starts before the
     interval residual confirms (EngineConfig.engage_threshold; a bool, or a list for rows)."""
     xp, (f0, f1, f2) = columns(F_hat)
-    return xp.out((abs(f0) > threshold[0]) | (abs(f1) > threshold[1]) | (abs(f2) > threshold[2]))
+    big = (abs(f0) > threshold[0]) | (abs(f1) > threshold[1]) | (abs(f2) > threshold[2])
+    return big if xp is Scalar else big.tolist()
 
 
 def integral(int0: np.ndarray, g_prev: np.ndarray, g: np.ndarray, dt) -> np.ndarray:
@@ -119,13 +126,14 @@ def ismsc_control(F_pred: np.ndarray, u_aud, sigma: np.ndarray, rho: float, phi:
     rho > 0, the switching term with a boundary layer phi against chattering."""
     u = -F_pred if u_aud is None else u_aud - F_pred
     if rho > 0:
-        xp, nrm = (Scalar if sigma.ndim == 1 else Rows), norm3(sigma)
+        xp, (s0, s1, s2) = columns(sigma)
         # u_c = -rho (W B)^-1 sigma / max(|sigma|, phi) - F_hat,  W B = I   (39)
-        u = u - rho * sigma / xp.col(xp.maximum(nrm, phi))
+        u = u - rho * sigma / xp.col(xp.maximum(xp.sqrt(s0 * s0 + s1 * s1 + s2 * s2), phi))
     return u
 
 
 def limited(u: np.ndarray, u_max: float) -> np.ndarray:
     """``u`` scaled down to |u| <= u_max (the same direction); unchanged, exactly, below."""
-    xp = Scalar if u.ndim == 1 else Rows
-    return u * xp.col(u_max / xp.maximum(norm3(u), u_max))
+    xp, (u0, u1, u2) = columns(u)
+    s = u_max / xp.maximum(xp.sqrt(u0 * u0 + u1 * u1 + u2 * u2), u_max)
+    return u if xp is Scalar and s == 1.0 else u * xp.col(s)

@@ -35,7 +35,6 @@ next hold interval plus the link latency.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -39,10 +39,6 @@ class Scalar:
     def col(a):
         return a
 
-    @staticmethod
-    def out(a):
-        return a
-
 
 class Rows:
     """The same functions on rows of samples (arrays of m)."""
@@ -58,17 +54,6 @@ class Rows:
     def col(a):
         """A per-sample value as a column, to scale rows."""
         return a[:, None]
-
-    @staticmethod
-    def out(a):
-        """A per-sample value as the state machines take it (a list)."""
-        return a.tolist()
-
-
-def norm3(a):
-    """|a| of 3-vectors (the last axis): a float for one sample (1-D), an array of m for rows."""
-    xp, (x, y, z) = columns(a)
-    return xp.sqrt(x * x + y * y + z * z)
 
 
 def columns(a):

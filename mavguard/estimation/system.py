@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .equations import hold_input, kf_estimate, lag_output, rao_estimate, recur
+from .equations import (aud_correction, hold_input, interval_excess, kf_estimate, lag_output, rao_estimate, recur,
+                        uio_error)
 from .lagaware import attitude_accel
 from .linalg import columns, expm
 from .model import B, lag_model
@@ -38,6 +39,10 @@ class _Step:
         self.g0T = np.ascontiguousarray(g0.T)
         self.g1T = np.ascontiguousarray(g1.T)
         self.folds: dict = {}
+
+
+OUT = {"F_hat": slice(0, 3), "x_tilde": slice(3, 9), "excess": slice(9, 21), "g": slice(21, 24),
+       "u_aud": slice(24, 27)}  # the columns of StackedSystem.outputs
 
 
 class StackedSystem:
@@ -231,14 +236,41 @@ class StackedSystem:
             return rao_estimate(x, X[..., self.s_rao], self.GH1T)  # (29)
         return kf_estimate(X, self.iF, self.ih)
 
+    def output_map(self, aud_gainT, compensation: bool) -> None:
+        """The chain's outputs after a step, linear in the state X and the inputs w at the
+        step's end, as one map Y = X MX + w MW: F_hat (29, or the filter's F + h),
+        x_tilde (18), the interval excess (Property 4's linear part) and, when
+        compensating, the integrand of sigma g = a_0 + u_aud and u_aud (``OUT``).  The
+        matrices are the same functions evaluated on the basis vectors, so each
+        equation stays written once; one product pair replaces a dozen small ones."""
+        def outputs(X, w):
+            x = w[:, :6]
+            x_tilde = uio_error(x, X[:, self.s_uio], self.RT)  # (18)
+            cols = [self.estimate(X, x), x_tilde, interval_excess(x, X[:, self.s_up], X[:, self.s_lo])]
+            if compensation:
+                a0 = lag_output(X[:, self.s_lr], w[:, 9:12], self.ClT, self.DlT)  # u_0 through the lag
+                u_aud = aud_correction(x_tilde, aud_gainT) if aud_gainT is not None else np.zeros_like(a0)
+                cols += [a0 + u_aud, u_aud]
+            return np.concatenate(cols, axis=1)
+        n = self.n
+        self.MX = np.ascontiguousarray(outputs(np.eye(n), np.zeros((n, 13))))
+        self.MW = np.ascontiguousarray(outputs(np.zeros((13, n)), np.eye(13)))
+        probe = np.random.default_rng(0)
+        X, w = probe.normal(size=(2, n)), probe.normal(size=(2, 13))
+        if not np.allclose(outputs(X, w), X @ self.MX + w @ self.MW, rtol=1e-12, atol=1e-9):
+            raise AssertionError("the chain's outputs are not linear in (X, w)")
+
+    def outputs(self, X: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Y = X MX + w MW (``output_map``) for one sample or rows; columns ``OUT``."""
+        return X @ self.MX + w @ self.MW
+
     def advance(self, X: np.ndarray, dt: float, w0: np.ndarray, w1: np.ndarray, attitude=None) -> tuple:
         """The steps of length ``dt`` from state ``X``: w0, w1 the inputs at the start and
         the end of each step (one step: 1-D; a run: rows), ``attitude`` the ATTITUDE at
-        each end (or None).  Returns the states after each step and F_hat there."""
+        each end (or None).  Returns the states after each step (``outputs`` reads them)."""
         d = self.discrete(dt)
         if self.kf is None:
-            Xs = recur(X, d.phi, hold_input(w0, w1, d.g0T, d.g1T))  # X_k = phi X_k-1 + b_k
-            return Xs, rao_estimate(w1[..., :6], Xs[..., self.s_rao], self.GH1T)  # (29)
+            return recur(X, d.phi, hold_input(w0, w1, d.g0T, d.g1T))  # X_k = phi X_k-1 + b_k
         kx, ky = self.kf[0], self.kf[1]
         use_att = attitude is not None and kx.lagged and ky.lagged
         f = self._fold(d, dt, 4 if use_att else 2)
@@ -251,5 +283,4 @@ class StackedSystem:
             # z_g = [g_x, g_x', g_y, g_y']: the attack's share of the achieved acceleration
             # (ATTITUDE's less the expected, the forwarded command through the lag) and its rate
             C = C + xp.stack([ax - a_x, adx - r_x, ay - a_y, ady - r_y]) @ f["Kg"]
-        Xs = recur(X, f["phi"], C)
-        return Xs, kf_estimate(Xs, self.iF, self.ih)
+        return recur(X, f["phi"], C)
