@@ -207,8 +207,12 @@ class StackedSystem:
         Kp[2, zl], Kp[5, zl] = Kz[:, 0], Kz[:, 1]
         T = np.ascontiguousarray
         f = {"phi": Apost @ d.phi, "Q0": T(d.g0T @ Apost.T), "Q1": T(d.g1T @ Apost.T + Kxy), "Kg": T(Kg),
-             "pre_phi": Ap @ d.phi[np.ix_(idx, idx)], "pre_Q0": T(d.g0T[:, idx] @ Ap.T),
-             "pre_Q1": T(d.g1T[:, idx] @ Ap.T + Kp)}
+             "pre_phi": Ap @ d.phi[np.ix_(idx, idx)]}
+        if rows == 4:
+            # one product pair for the whole step, the pre part and q's share of w1
+            # (``advance``): columns [X | pre | q]
+            f["Q0c"] = T(np.hstack([f["Q0"], d.g0T[:, idx] @ Ap.T, np.zeros((13, self.att_W.shape[1]))]))
+            f["Q1c"] = T(np.hstack([f["Q1"], d.g1T[:, idx] @ Ap.T + Kp, self.att_W]))
         d.folds[rows] = f
         return f
 
@@ -274,13 +278,15 @@ class StackedSystem:
         kx, ky = self.kf[0], self.kf[1]
         use_att = attitude is not None and kx.lagged and ky.lagged
         f = self._fold(d, dt, 4 if use_att else 2)
-        C = hold_input(w0, w1, f["Q0"], f["Q1"])  # the step and the updates on p, v
-        if use_att:
-            # the lags and the vertical filter first: the horizontal measurement needs them
-            P = recur(X[self.pre], f["pre_phi"], hold_input(w0, w1, f["pre_Q0"], f["pre_Q1"]))
-            xp, (a_x, a_y, a_zF, r_x, r_y) = columns(P @ self.att_P + w1 @ self.att_W)
-            ax, ay, adx, ady = attitude_accel(attitude, a_zF)
-            # z_g = [g_x, g_x', g_y, g_y']: the attack's share of the achieved acceleration
-            # (ATTITUDE's less the expected, the forwarded command through the lag) and its rate
-            C = C + xp.stack([ax - a_x, adx - r_x, ay - a_y, ady - r_y]) @ f["Kg"]
-        return recur(X, f["phi"], C)
+        if not use_att:
+            return recur(X, f["phi"], hold_input(w0, w1, f["Q0"], f["Q1"]))  # the step and the updates
+        n, npre = self.n, self.pre.size
+        Cc = hold_input(w0, w1, f["Q0c"], f["Q1c"])
+        C = Cc[..., :n]  # the step and the updates on p, v
+        # the lags and the vertical filter first: the horizontal measurement needs them
+        P = recur(X[self.pre], f["pre_phi"], Cc[..., n:n + npre])
+        xp, (a_x, a_y, a_zF, r_x, r_y) = columns(P @ self.att_P + Cc[..., n + npre:])
+        ax, ay, adx, ady = attitude_accel(attitude, a_zF)
+        # z_g = [g_x, g_x', g_y, g_y']: the attack's share of the achieved acceleration
+        # (ATTITUDE's less the expected, the forwarded command through the lag) and its rate
+        return recur(X, f["phi"], C + xp.stack([ax - a_x, adx - r_x, ay - a_y, ady - r_y]) @ f["Kg"])
