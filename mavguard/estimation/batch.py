@@ -19,17 +19,17 @@ from typing import Optional
 
 import numpy as np
 
-from .calllog import RESTART, CallLog
-from .engine import Engine, RunResult, in_force_or, take
-from .system import OUT
+from .calllog import RESTART, CallLog, in_force_or, take
 from .model import Reference, control, position_error
+from .outputs import RunResult
+from .system import OUT
 
 
 class RefTable:
     """A CallLog's references as a table of Eq. 5's terms (``ControlTerms.rows``), plus
     any Reference the engine already held (appended on first sight)."""
 
-    def __init__(self, log: CallLog, engine: Engine):
+    def __init__(self, log: CallLog, engine):
         self.log, self.terms = log, engine.terms
         self.P, self.V, self.A = log.ref_p, log.ref_v, log.ref_a
         self._ids = {id(r): i for i, r in log._refs.items()}
@@ -67,8 +67,9 @@ class RefTable:
         return tuple(a[rows] for a in self.rows)
 
 
-def run_log(engine: Engine, log: CallLog) -> RunResult:
-    """``Engine.run_log``: the calls of ``log`` in order, runs of samples as arrays."""
+def run_log(engine, log: CallLog) -> RunResult:
+    """``Engine.run_log``: the calls of ``log`` in order through ``engine`` (an Engine),
+    runs of samples as arrays."""
     log.check()
     m = len(log)
     res = RunResult.empty(m)
@@ -104,10 +105,10 @@ def run_log(engine: Engine, log: CallLog) -> RunResult:
     return res
 
 
-def _run(engine: Engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) -> tuple:
+def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) -> tuple:
     """A run of samples from ``k0`` on (the calls before ``k0`` are made): the next sample
-    index, the next call index, and whether something other than the run's length ended
-    it (a clip, a change of step length)."""
+    index, the next call index, and whether the run stopped short (nothing to run, or a
+    clip ended it), after which ``run_log`` steps FAST_MIN samples before trying again."""
     cfg = engine.cfg
     T, evb, evr, evt, with_att, R_all = lists
     t_prev = engine.t

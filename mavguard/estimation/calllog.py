@@ -17,6 +17,9 @@ samples, 60,000 setpoints) is a few arrays instead of 100,000 Python objects:
   ``t_sent`` None) and ``ev_before`` the index of the first sample stepped after the
   call (after the last sample: ``len(t)``).
 
+``take`` and ``in_force_or`` are the rule for which reported setpoint is in force over
+a step, used by ``Engine.step`` and the batch path alike.
+
 ``from_calls`` and ``to_calls`` convert from and to the list form of ``Engine.run``
 (items ``(t, p, v, ref, attitude)``, ``(FORWARDED, setpoint, t_sent)``, None for a
 restart); ``to_calls(log) == calls`` element for element, to the bit.
@@ -31,7 +34,7 @@ import numpy as np
 
 from .model import Reference
 
-__all__ = ["CallLog", "FORWARDED", "RESTART"]
+__all__ = ["CallLog", "FORWARDED", "RESTART", "in_force_or", "take"]
 
 FORWARDED = "forwarded"  # the tag of a forwarded report in the list form (engine.FORWARDED)
 RESTART = -1  # ev_ref of a restart
@@ -156,3 +159,23 @@ class CallLog:
                 out.append((float(self.t[k]), tuple(float(x) for x in self.p[k]),
                             tuple(float(x) for x in self.v[k]), self.reference(int(self.ref[k])), self.attitude(k)))
         return out
+
+
+def in_force_or(fwd, gcs):
+    """The setpoint in force at the vehicle over a step: the last one reported sent, or,
+    until the first report, the GCS's own (a Reference, or a row of the batch path's
+    table)."""
+    return gcs if fwd is None else fwd
+
+
+def take(events: list, t_mid: float, fwd):
+    """The setpoint in force over a step whose middle is ``t_mid``: the last reported of
+    those sent up to then (reports come in the order the setpoints were sent), and the
+    rest of the queue."""
+    keep = []
+    for te, f in events:
+        if te <= t_mid:
+            fwd = f
+        else:
+            keep.append((te, f))
+    return fwd, keep

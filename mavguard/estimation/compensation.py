@@ -39,6 +39,10 @@ _ZERO3.flags.writeable = False
 
 
 class Compensator:
+    """The compensation's state: engaged or not, the sliding surface of the engaged
+    stretch (v(t0), the integral, the last integrand) and the last u_c and sigma, which
+    ``Engine.forward`` delivers.  ``mode``: "estimate" (u_c = -F_hat) or "ismsc"."""
+
     def __init__(self, mode: str, rho: float, phi: float, u_max: float):
         self.mode = mode
         self.rho = rho if mode == "ismsc" else 0.0  # "estimate": no switching term

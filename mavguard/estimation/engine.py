@@ -51,13 +51,15 @@ from typing import Optional
 
 import numpy as np
 
-from .calllog import FORWARDED, CallLog  # noqa: F401 - FORWARDED: the run() item tag, re-exported
+from .batch import run_log
+from .calllog import FORWARDED, CallLog, in_force_or, take  # noqa: F401 - FORWARDED: the run() item tag, re-exported
 from .compensation import Compensator
 from .detector import Detector, DetectorConfig
 from .equations import engage_force, interval_residual, kf_predicted
 from .interval import IntervalObserver
 from .lagaware import AxisModel, LagAwareDesign
 from .model import ControlTerms, Envelope, Reference, VehicleModel, control, position_error
+from .outputs import Output, RunResult  # noqa: F401 - re-exported: Engine's results
 from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
@@ -114,98 +116,8 @@ class EngineConfig:
         self.engage_threshold = np.asarray(self.engage_threshold, dtype=float).reshape(3)
 
 
-@dataclass
-class Output:
-    """What the chain concluded at one telemetry sample (all NED, SI)."""
-
-    t: float
-    flag: int
-    compensated: bool
-    compensating: bool
-    F_hat: np.ndarray
-    u_c: np.ndarray
-    e_p: np.ndarray
-    x_tilde: np.ndarray
-    r: float
-    upper: np.ndarray
-    lower: np.ndarray
-    sigma: np.ndarray
-    restarted: bool = False
-
-
-@dataclass
-class RunResult:
-    """``Engine.run_log``'s outputs, one row per sample (the fields of ``Output``)."""
-
-    t: np.ndarray
-    flag: np.ndarray
-    compensated: np.ndarray
-    compensating: np.ndarray
-    F_hat: np.ndarray
-    u_c: np.ndarray
-    e_p: np.ndarray
-    x_tilde: np.ndarray
-    r: np.ndarray
-    upper: np.ndarray
-    lower: np.ndarray
-    sigma: np.ndarray
-    restarted: np.ndarray
-
-    @classmethod
-    def empty(cls, m: int) -> "RunResult":
-        z = lambda w: np.zeros((m, w))  # noqa: E731
-        return cls(np.zeros(m), np.zeros(m, np.int64), np.zeros(m, bool), np.zeros(m, bool), z(3), z(3), z(3),
-                   z(6), np.zeros(m), z(6), z(6), z(3), np.zeros(m, bool))
-
-    def __len__(self) -> int:
-        return int(self.t.shape[0])
-
-    def put(self, k: int, o: Output) -> None:
-        self.t[k], self.flag[k], self.compensated[k], self.compensating[k] = o.t, o.flag, o.compensated, o.compensating
-        self.F_hat[k], self.u_c[k], self.e_p[k], self.x_tilde[k] = o.F_hat, o.u_c, o.e_p, o.x_tilde
-        self.r[k], self.upper[k], self.lower[k], self.sigma[k], self.restarted[k] = \
-            o.r, o.upper, o.lower, o.sigma, o.restarted
-
-    def put_many(self, k0, t, flag, compensated, compensating, F_hat, u_c, e_p, x_tilde, r, upper, lower,
-                 sigma) -> None:
-        s = slice(k0, k0 + len(t))
-        self.t[s], self.flag[s], self.compensated[s], self.compensating[s] = t, flag, compensated, compensating
-        self.F_hat[s], self.u_c[s], self.e_p[s], self.x_tilde[s] = F_hat, u_c, e_p, x_tilde
-        self.r[s], self.upper[s], self.lower[s], self.sigma[s] = r, upper, lower, sigma
-
-    def output(self, k: int) -> Output:
-        return Output(float(self.t[k]), int(self.flag[k]), bool(self.compensated[k]), bool(self.compensating[k]),
-                      self.F_hat[k].copy(), self.u_c[k].copy(), self.e_p[k].copy(), self.x_tilde[k].copy(),
-                      float(self.r[k]), self.upper[k].copy(), self.lower[k].copy(), self.sigma[k].copy(),
-                      bool(self.restarted[k]))
-
-    def outputs(self) -> list:
-        return [self.output(k) for k in range(len(self))]
-
-
-
 _ONE = np.ones(1)  # the constant input of the stacked system
 _F, _XT, _EX, _G, _UA = (OUT[k] for k in ("F_hat", "x_tilde", "excess", "g", "u_aud"))
-
-
-def in_force_or(fwd, gcs):
-    """The setpoint in force at the vehicle over a step: the last one reported sent, or,
-    until the first report, the GCS's own (a Reference, or a row of the batch path's
-    table)."""
-    return gcs if fwd is None else fwd
-
-
-def take(events: list, t_mid: float, fwd):
-    """The setpoint in force over a step whose middle is ``t_mid``: the last reported of
-    those sent up to then (reports come in the order the setpoints were sent), and the
-    rest of the queue."""
-    keep = []
-    for te, f in events:
-        if te <= t_mid:
-            fwd = f
-        else:
-            keep.append((te, f))
-    return fwd, keep
 
 
 class Engine:
@@ -428,9 +340,7 @@ class Engine:
         for each, to floating-point round-off, much faster on long logs."""
         return self.run_log(CallLog.from_calls(items)).outputs()
 
-    def run_log(self, log: CallLog) -> "RunResult":
+    def run_log(self, log: CallLog) -> RunResult:
         """``run`` on the array form of the calls (calllog.py), with array outputs: the
         batch path (batch.py)."""
-        from .batch import run_log
-
         return run_log(self, log)
