@@ -79,9 +79,7 @@ class Setpoint:
         """``interpret_setpoint`` of the GCS's message for this autopilot: (Reference or None, why)."""
         it = self._interp
         if it is None or it[0] != autopilot:
-            msg = self.message()
-            ref_why = (None, "undecodable") if msg is None else interpret_setpoint(msg, autopilot)
-            it = self._interp = (autopilot, ref_why)
+            it = self._interp = (autopilot, _interpret(self.message(), autopilot))
         return it[1]
 
     def sent_interpretation(self, autopilot: Optional[int]) -> tuple:
@@ -90,10 +88,12 @@ class Setpoint:
             return self.interpretation(autopilot)
         it = self._sent_interp
         if it is None or it[0] != autopilot:
-            msg = self.sent()
-            ref_why = (None, "undecodable") if msg is None else interpret_setpoint(msg, autopilot)
-            it = self._sent_interp = (autopilot, ref_why)
+            it = self._sent_interp = (autopilot, _interpret(self.sent(), autopilot))
         return it[1]
+
+
+def _interpret(msg, autopilot: Optional[int]) -> tuple:
+    return (None, "undecodable") if msg is None else interpret_setpoint(msg, autopilot)
 
 
 class GcsDatagram:

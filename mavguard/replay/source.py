@@ -97,21 +97,6 @@ def detect_format(path: str) -> str:
     return "mcap" if head == MCAP_MAGIC else "tlog"
 
 
-def _items(info: SourceInfo, raw: bytes) -> list:
-    items = split(raw)
-    for it in items:
-        if type(it) is Frame:
-            if it.version == 1:
-                info.frames_v1 += 1
-            else:
-                info.frames_v2 += 1
-            if it.signed:
-                info.signed += 1
-        else:
-            info.garbage += 1
-    return items
-
-
 def events(path: str, progress: Optional[Callable[[int], None]] = None) -> tuple[SourceInfo, Iterator]:
     """(info, iterator of batches of guard events, in arrival order).  ``info`` fills in as
     the iterator runs; a broken file ends the iterator after its last good record and sets
