@@ -379,9 +379,7 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
                 akw.setdefault("scenario", str(st.scenario_file))
             st.attack_log = Path(akw.setdefault("log", work / "attack.jsonl"))
             akw.setdefault("speed_hint", speed)
-            st.attacker = start_attacker("udpin:127.0.0.1:0", upstream=upstream, **akw)
-            if realtime is not None:
-                sched.realtime(realtime, st.attacker.pid)
+            st.attacker = start_attacker("udpin:127.0.0.1:0", upstream=upstream, realtime=realtime, **akw)
             downstream_url = f"udpout:127.0.0.1:{int(st.attacker.ready['downstream'].rsplit(':', 1)[1])}"
         elif guard:
             downstream_url = f"udpout:127.0.0.1:{st.guard.vehicle_port}"
@@ -393,11 +391,9 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
         if signing_key is not None:
             vkw.setdefault("signing_key", signing_key)
         if downstream_url is None:
-            st.vehicle = start_vehicle(autopilot, speed=speed, **vkw)
+            st.vehicle = start_vehicle(autopilot, speed=speed, realtime=realtime, **vkw)
         else:
-            st.vehicle = start_vehicle(autopilot, speed=speed, link=downstream_url, **vkw)
-        if realtime is not None:
-            sched.realtime(realtime, st.vehicle.pid)
+            st.vehicle = start_vehicle(autopilot, speed=speed, link=downstream_url, realtime=realtime, **vkw)
     except BaseException:
         st.stop()
         raise

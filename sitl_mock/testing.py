@@ -114,6 +114,23 @@ class ChildProcess:
         self.stop()
 
 
+#: the real-time priority (SCHED_RR) of the processes these helpers start, where the system
+#: allows it (root): the vehicle and the attacker are the world under test, and at --speed 5
+#: a 20 ms scheduling delay on a busy machine is 100 ms of vehicle time, which no vehicle or
+#: relay does.  None: normal priority.  (mavguard has the same for its guard, in
+#: ``mavguard.sched``; sitl_mock keeps its own few lines: it never imports mavguard.)
+REALTIME = 10
+
+
+def set_realtime(pid: int, priority: int) -> bool:
+    """SCHED_RR at ``priority`` for process ``pid``; False where the system refuses it."""
+    try:
+        os.sched_setscheduler(pid, os.SCHED_RR, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
 class SitlProcess(ChildProcess):
     """A running ``sitl-mock`` program: its pid, ready line, and a clean stop.
 
@@ -123,11 +140,12 @@ class SitlProcess(ChildProcess):
     program = "?"
     listen = "?"
 
-    def __init__(self, argv: Sequence[str], ready_timeout: float = 20.0):
+    def __init__(self, argv: Sequence[str], ready_timeout: float = 20.0, realtime: Optional[int] = REALTIME):
         self.argv = list(argv)
         self._stderr = tempfile.TemporaryFile(mode="w+b")
         self.proc = subprocess.Popen(self.argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=self._stderr, env=_env(), start_new_session=True)
+        self.realtime = realtime is not None and set_realtime(self.proc.pid, realtime)
         self._lines: "queue.Queue[Optional[str]]" = queue.Queue()
         self._reader = threading.Thread(target=self._read_stdout, daemon=True)
         self._reader.start()
@@ -256,14 +274,15 @@ def vehicle_argv(autopilot: str = "px4", *, speed: float = 1.0, link: str = "udp
     return argv + list(extra_args)
 
 
-def start_vehicle(autopilot: str = "px4", *, ready_timeout: float = 20.0, **kwargs) -> VehicleProcess:
+def start_vehicle(autopilot: str = "px4", *, ready_timeout: float = 20.0, realtime: Optional[int] = REALTIME,
+                  **kwargs) -> VehicleProcess:
     """Start ``sitl-mock vehicle`` on a free loopback port; returns once it is ready.
 
     Keyword arguments: speed, link, airborne, initial_position (NED), scenario, seed,
     duration (vehicle seconds), signing_key (hex), setpoint_log (path), params
     ({NAME: value}), mode, extra_args (more CLI flags).
     """
-    return VehicleProcess(vehicle_argv(autopilot, **kwargs), ready_timeout)
+    return VehicleProcess(vehicle_argv(autopilot, **kwargs), ready_timeout, realtime)
 
 
 def attacker_argv(downstream: str, *, upstream: str = "udpin:127.0.0.1:0",
@@ -299,14 +318,15 @@ def attacker_argv(downstream: str, *, upstream: str = "udpin:127.0.0.1:0",
     return argv + list(extra_args)
 
 
-def start_attacker(downstream: str, *, ready_timeout: float = 20.0, **kwargs) -> AttackerProcess:
+def start_attacker(downstream: str, *, ready_timeout: float = 20.0, realtime: Optional[int] = REALTIME,
+                   **kwargs) -> AttackerProcess:
     """Start ``sitl-mock attacker`` relaying to ``downstream`` (e.g. ``veh.client_url``).
 
     Keyword arguments: upstream, attack (a dict as in a scenario's [attack] table, NED),
     scenario, log (JSONL path), duration (wall seconds), signing_key, speed_hint,
     extra_args.
     """
-    return AttackerProcess(attacker_argv(downstream, **kwargs), ready_timeout)
+    return AttackerProcess(attacker_argv(downstream, **kwargs), ready_timeout, realtime)
 
 
 # --------------------------------------------------------------------------------------
