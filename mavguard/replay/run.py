@@ -37,6 +37,7 @@ class _Out:
     u_c = _ZERO
     compensating = False
     compensated = False
+    restarted = False
     flag = 0
 
 
@@ -150,7 +151,9 @@ def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
     ev = _Events()
     # on the events' clock: every deadline (a sample waiting for its ATTITUDE) is met
     # before the first event received after it, as live, whatever the batch
-    guard = Guard(_options(), [DetectStage(estimators), ev], clock=None, log=lambda line: None,
+    errors: list = []  # the guard's log: kept only for a stage's failure, which ends the replay
+    guard = Guard(_options(), [DetectStage(estimators), ev], clock=None,
+                  log=lambda line: errors.append(line) if '"stage_error"' in line else None,
                   use_attitude=use_attitude)
     process = guard.process
     # the pass makes a few hundred thousand short-lived, acyclic records: the cyclic
@@ -163,6 +166,10 @@ def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
     finally:
         if collecting:
             gc.enable()
+    if guard.counters["stage_errors"]:
+        # a stage that raises is logged and skipped live (the link must stay up); in a
+        # replay it means the calls collected are not the live guard's: say so, loudly
+        raise RuntimeError(f"replay: {guard.counters['stage_errors']} guard stage errors, first: {errors[:1]}")
     guard.done()
     vehicles = {}
     for sysid, v in guard.vehicles.items():

@@ -87,6 +87,7 @@ def test_paper_scenarios_flags_and_detection(flights, scenario):
     assert not [f for f in flags if f["t"] < min(res["marks"]) and f["flag"] != 0]
     c = res["vehicle_final"]["counters"]
     assert c["setpoints_rejected"] == 0, "the vehicle refused setpoints"
+    assert res["guard"]["guard"]["stage_errors"] == 0  # a stage that raised is skipped live: none may
 
 
 def test_paper_bias_compensation_against_monitoring(flights):
