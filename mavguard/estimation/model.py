@@ -135,10 +135,28 @@ class VehicleModel:
     dd_lower: np.ndarray = field(default_factory=lambda: np.full(3, -0.8))
     dd_upper: np.ndarray = field(default_factory=lambda: np.full(3, 0.8))
     lag: ResponseLag = field(default_factory=ResponseLag)
+    # The autopilot's controller structure beyond Eq. 5 (docs/theory.md, section 13):
+    # "paper" (Eq. 5 alone), "px4" (PositionControl: P to a limited velocity setpoint,
+    # velocity PID) or "ardupilot" (AC_PosControl: shaped target, sqrt controller, PID).
+    structure: str = "paper"
+    ki: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity-loop integral gain [1/s^2]
+    kd: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity-loop derivative gain [1]
+    vel_max: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))  # (horizontal, up, down) [m/s]
+    accel_max_xy: float = np.inf  # horizontal acceleration limit of the shaping (ArduPilot) [m/s^2]
+    jerk_max_xy: float = np.inf  # horizontal jerk limit of the shaping (ArduPilot) [m/s^3]
+
+    STRUCTURES = ("paper", "px4", "ardupilot")
 
     def __post_init__(self):
         self.kp = as_vector(self.kp, 3, "kp")
         self.kv = as_vector(self.kv, 3, "kv")
+        if self.structure not in self.STRUCTURES:
+            raise ShapeError(f"structure must be one of {', '.join(self.STRUCTURES)}, got {self.structure!r}")
+        self.ki = as_vector(self.ki, 3, "ki")
+        self.kd = as_vector(self.kd, 3, "kd")
+        self.vel_max = np.asarray(self.vel_max, dtype=float).reshape(3)
+        if np.any(self.ki < 0) or np.any(self.kd < 0) or np.any(~(self.vel_max > 0)):
+            raise ShapeError("ki and kd must be >= 0 and vel_max > 0")
         if np.any(self.kp <= 0) or np.any(self.kv <= 0):
             raise ShapeError("kp and kv must be positive (the paper's Kp = -diag(kp), Kv = -diag(kv))")
         self.D = as_matrix(self.D, (6, None), "D")
