@@ -179,8 +179,7 @@ class PaperController(FlightController):
 
     def __init__(self, params: Optional[Mapping[str, float]] = None, *, airframe: Optional[Airframe] = None,
                  yaw: float = 0.0, model: Optional["Params"] = None):
-        from .dynamics import Params
-        self.model = model if model is not None else Params()
+        self.model = model if model is not None else dynamics.Params()
         if airframe is None:
             airframe = Airframe(self.model.mass, tuple(self.model.inertia), name="paper Table 4")
         super().__init__(params, airframe=airframe, yaw=yaw)
@@ -189,13 +188,12 @@ class PaperController(FlightController):
         pass  # stateless; the yaw hold stays the initial yaw, as it always has
 
     def update(self, dt: float, sp: "Setpoint", st: "State") -> Command:
-        from .dynamics import attitude_target, position_control
         prm = self.model
         p, v, xi, w = st.position, st.velocity, st.attitude, st.rates
         # Position loop (Eq. 5) and desired attitude (Eq. 3).
-        a_cmd = position_control(sp, p, v, prm)
+        a_cmd = dynamics.position_control(sp, p, v, prm)
         yaw_d = sp.yaw if sp.yaw is not None else self.yaw0
-        phi_d, theta_d, _ = attitude_target(a_cmd, yaw_d, prm)
+        phi_d, theta_d, _ = dynamics.attitude_target(a_cmd, yaw_d, prm)
         # Thrust along the current body axis: f = F~ . R e3.
         m = prm.mass
         ph, th, ps = xi
@@ -264,3 +262,8 @@ def available_controllers() -> list[str]:
             continue
         out.append(name)
     return out
+
+
+# At the end: dynamics imports this module at its top, and this one uses dynamics'
+# position_control / attitude_target / Params at call time (either may be imported first).
+from . import dynamics  # noqa: E402

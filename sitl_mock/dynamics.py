@@ -26,11 +26,15 @@ This module never imports mavguard: it is the other side of the wire.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
+import sys
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Optional, Sequence
+
+from .controller import Airframe, Command, FlightController, PaperController, controller_class
 
 GRAVITY = 9.80665
 
@@ -262,6 +266,10 @@ class PointMass(Plant):
             v[i] += acc * dt
         self.t += dt
 
+    def demand_at_rest(self, sp: Setpoint, position: Sequence[float], dt: float = 0.002) -> Vec3:
+        """Eq. 5's acceleration demand at rest at ``position`` (lift-off, see RigidBody)."""
+        return position_control(sp, tuple(position), (0.0, 0.0, 0.0), self.params)
+
     @property
     def state(self) -> State:
         a = self._a_cmd
@@ -277,28 +285,44 @@ def _wrap(angle: float) -> float:
 
 
 class RigidBody(Plant):
-    """Eq. 1-5: translational dynamics driven by thrust along the body axis.
+    """Eq. 1-2 and Euler's equation, flown by a ``controller.FlightController``.
 
     State: p, v (NED), Euler angles xi = (phi, theta, psi) (ZYX), body rates w.
       m v' = -f R(xi) e3 + m g e3 + m D_v dd      (Eq. 1-2, NED)
       p'   = v + D_p dd
       I w' = tau - w x (I w)                      (Euler's equation; the paper's M xi'' + N xi' = tau)
       xi'  = T(xi) w                              (Euler-angle kinematics)
-      tau  = -K_xi (xi - xi_d) - K_w xi'          (Eq. 5, sign corrected)
-      f    = F~ . (R e3)                          (thrust along the current body axis)
-    The controller (position and attitude) is sampled once per step; the body is
-    integrated with RK4 within it.
+    The controller gives the thrust f [N] and the torques tau [N m].  By default it is
+    ``controller.PaperController`` (Eq. 5 and Eq. 3 with tau = -K_xi (xi - xi_d) - K_w xi',
+    f = F~ . (R e3)); ``px4.Px4Controller`` is PX4's.  The controller is sampled once per
+    step; the body is integrated with RK4 within it.
+
+    ``controller``: a FlightController; its ``airframe`` then gives the body's mass and
+    inertia (``params`` keeps the disturbance input D).  Without one, the paper's
+    controller on ``params`` (read live: changing ``params.kp`` changes the gains).
     """
 
     kind = "rigid-body"
 
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
+    def __init__(self, params: Optional[Params] = None, position: Sequence[float] = (0.0, 0.0, 0.0),
+                 velocity: Sequence[float] = (0.0, 0.0, 0.0), yaw: float = 0.0,
+                 controller: Optional[FlightController] = None):
+        if controller is not None:
+            af = controller.airframe
+            base = params or Params()
+            if base.mass != af.mass or tuple(base.inertia) != tuple(af.inertia):
+                params = dataclasses.replace(base, mass=af.mass, inertia=tuple(af.inertia))
+        super().__init__(params, position, velocity, yaw)
+        if controller is None:
+            controller = PaperController(airframe=None, yaw=self._yaw0, model=self.params)
+        self.controller = controller
         self._xi = [0.0, 0.0, self._yaw0]
         self._w = [0.0, 0.0, 0.0]
         self._xi_d: Vec3 = (0.0, 0.0, self._yaw0)
         self._f = self.params.mass * GRAVITY
         self._acc: Vec3 = (0.0, 0.0, 0.0)
+        self._cmd: Optional[Command] = None
+        controller.reset(self.state)
 
     def _reset_attitude(self, yaw: float) -> None:
         self._xi[:] = [0.0, 0.0, _wrap(yaw)]
@@ -306,6 +330,27 @@ class RigidBody(Plant):
         self._xi_d = (0.0, 0.0, _wrap(yaw))
         self._f = self.params.mass * GRAVITY
         self._acc = (0.0, 0.0, 0.0)
+        self._cmd = None
+        self.controller.reset(self.state)
+
+    @property
+    def command(self) -> Optional[Command]:
+        """The controller's last output (None before the first step and after a reset)."""
+        return self._cmd
+
+    def demand_at_rest(self, sp: Setpoint, position: Sequence[float], dt: float = 0.002) -> Vec3:
+        """The acceleration the controller asks for at rest, level, at ``position``.
+
+        For lift-off: the vehicle on the ground asks this each step and leaves the
+        ground once the demand points up.  The controller is reset afterwards (PX4 and
+        ArduCopter hold their integrators while landed).
+        """
+        yaw = self._xi[2]
+        st = State(tuple(position), (0.0, 0.0, 0.0), (0.0, 0.0, yaw), (0.0, 0.0, 0.0),
+                   (0.0, 0.0, 0.0), (0.0, 0.0, yaw), 0.0, (0.0, 0.0, 0.0))
+        a = self.controller.update(dt, sp, st).accel_demand
+        self.controller.reset(st)
+        return a
 
     def _deriv(self, s, tau, f, dp, dv):
         prm = self.params
@@ -337,35 +382,18 @@ class RigidBody(Plant):
 
     def step(self, dt: float) -> None:
         prm = self.params
-        sp = self.setpoint
         dd = self.disturbance
         dp = (prm.d_p[0] * dd[0], prm.d_p[1] * dd[1], prm.d_p[2] * dd[2])
         dv = (prm.d_v[0] * dd[0], prm.d_v[1] * dd[1], prm.d_v[2] * dd[2])
         p, v, xi, w = self._p, self._v, self._xi, self._w
-        # Position loop (Eq. 5) and desired attitude (Eq. 3).
-        a_cmd = position_control(sp, p, v, prm)
-        yaw_d = sp.yaw if sp.yaw is not None else self._yaw0
-        phi_d, theta_d, _ = attitude_target(a_cmd, yaw_d, prm)
-        self._a_cmd = a_cmd
-        self._xi_d = (phi_d, theta_d, yaw_d)
-        # Thrust along the current body axis: f = F~ . R e3.
-        m = prm.mass
-        ph, th, ps = xi
-        b3 = (math.cos(ps) * math.sin(th) * math.cos(ph) + math.sin(ps) * math.sin(ph),
-              math.sin(ps) * math.sin(th) * math.cos(ph) - math.cos(ps) * math.sin(ph),
-              math.cos(th) * math.cos(ph))
-        f = m * (-a_cmd[0] * b3[0] - a_cmd[1] * b3[1] + (GRAVITY - a_cmd[2]) * b3[2])
-        f = max(0.0, f)
+        st = State(tuple(p), tuple(v), tuple(xi), tuple(w), self._acc, self._xi_d, self._f, self._a_cmd)
+        cmd = self.controller.update(dt, self.setpoint, st)
+        self._cmd = cmd
+        self._a_cmd = cmd.accel_demand
+        self._xi_d = cmd.attitude_target
+        f = cmd.thrust
         self._f = f
-        # Attitude loop (Eq. 5, sign corrected) on Euler angles and Euler rates.
-        sph, cph = math.sin(ph), math.cos(ph)
-        cth = math.cos(th)
-        rates = (w[0] + (w[1] * sph + w[2] * cph) * math.tan(th),
-                 w[1] * cph - w[2] * sph,
-                 (w[1] * sph + w[2] * cph) / cth)
-        err = (ph - phi_d, th - theta_d, _wrap(ps - yaw_d))
-        ka, kr = prm.k_att, prm.k_rate
-        tau = tuple(-ka[i] * err[i] - kr[i] * rates[i] for i in range(3))
+        tau = cmd.torque
         # RK4 over the step with the controller held.
         s0 = (*p, *v, *xi, *w)
         k1 = self._deriv(s0, tau, f, dp, dv)
@@ -393,13 +421,36 @@ class RigidBody(Plant):
 
 PLANTS = {"point-mass": PointMass, "rigid-body": RigidBody}
 
+# Vehicle names: the plant and the flight controller flying it.  "paper" is the
+# rigid body with the paper's controller (the same as "rigid-body"); "px4" and
+# "arducopter" the rigid body with the stock autopilot's controller on that
+# controller's own airframe (its module's ``AIRFRAME``).
+VEHICLES = {"paper": "paper", "rigid-body": "paper", "point-mass": None, "px4": "px4",
+            "arducopter": "arducopter"}
 
-def make_plant(kind: str, params: Optional[Params] = None, **kwargs) -> Plant:
-    try:
-        cls = PLANTS[kind]
-    except KeyError:
-        raise ValueError(f"unknown plant {kind!r}; choose one of {', '.join(PLANTS)}") from None
-    return cls(params, **kwargs)
+
+def make_plant(kind: str, params: Optional[Params] = None, *, controller_params=None, **kwargs) -> Plant:
+    """A plant by name: "point-mass", "rigid-body" / "paper", "px4", "arducopter".
+
+    ``params`` (the paper's Table 4) gives the disturbance input D for all of them and
+    the airframe and gains for the paper's two; ``controller_params`` overrides the
+    stock controller's firmware defaults by name (px4, arducopter).
+    """
+    if kind not in VEHICLES:
+        raise ValueError(f"unknown plant {kind!r}; choose one of {', '.join(VEHICLES)}")
+    ctl = VEHICLES[kind]
+    if ctl is None:
+        if controller_params:
+            raise ValueError("the point mass has no flight controller parameters")
+        return PointMass(params, **kwargs)
+    if ctl == "paper":
+        if controller_params:
+            raise ValueError("the paper's controller has no firmware parameters")
+        return RigidBody(params, **kwargs)
+    cls = controller_class(ctl)
+    module = sys.modules[cls.__module__]
+    controller = cls(controller_params, airframe=module.AIRFRAME, yaw=float(kwargs.get("yaw", 0.0)))
+    return RigidBody(params, controller=controller, **kwargs)
 
 
 @dataclass
