@@ -5,8 +5,16 @@ value has a default that works for the paper's vehicle (Table 4), so an empty fi
 is valid.  All vectors are NED.  Unknown keys are errors (a typo must not silently
 fall back to a default in flight software).
 
+The keys the file sets are kept in ``GuardConfig.explicit`` ("section.key"): only
+those override what a vehicle reports about itself (``vehicle_params``; the proxy
+reads the parameters at connect).  The order is: a key in the file, then the
+vehicle's value, then the built-in default.
+
     [vehicle]        kp, kv (Eq. 5), lag_wn, lag_zeta (identified response lag),
-                     max_tilt_deg, az_min, az_max (what the vehicle can achieve)
+                     max_tilt_deg, az_min, az_max (what the vehicle can achieve),
+                     structure, ki, kd, vel_max, accel_max_xy, jerk_max_xy (the
+                     autopilot's controller beyond Eq. 5), att_p, acc_z_p, acc_z_i
+                     (its inner loops' gains, raw), params (read them from the vehicle)
     [disturbance]    D (6x3) or its diagonal blocks D_p, D_v; lower, upper (Assumption 4)
     [telemetry]      rate and the noise of LOCAL_POSITION_NED / ATTITUDE (1 sigma)
     [detector]       eps, eps_x, tau, t_on, t_off, warmup (detector.py)
@@ -35,15 +43,16 @@ class ConfigError(ValueError):
     """The configuration file is missing, malformed or inconsistent (the user's to fix)."""
 
 
-def _vec(value, n: int, name: str) -> list[float]:
+def _vec(value, n: int, name: str, allow_inf: bool = False) -> list[float]:
     if isinstance(value, (int, float)):
         value = [value] * n
     try:
         out = [float(v) for v in value]
     except (TypeError, ValueError):
         raise ConfigError(f"{name} must be {n} numbers, got {value!r}") from None
-    if len(out) != n or not all(math.isfinite(v) for v in out):
-        raise ConfigError(f"{name} must be {n} finite numbers, got {value!r}")
+    ok = (lambda v: v == v) if allow_inf else math.isfinite
+    if len(out) != n or not all(ok(v) for v in out):
+        raise ConfigError(f"{name} must be {n} {'numbers' if allow_inf else 'finite numbers'}, got {value!r}")
     return out
 
 
@@ -57,6 +66,18 @@ class VehicleSection:
     max_tilt_deg: float = 45.0
     az_min: Optional[float] = None
     az_max: float = 0.95 * 9.80665
+    # the autopilot's controller structure (estimation/model.py VehicleModel): "auto" is the
+    # vehicle's HEARTBEAT autopilot (PX4 -> "px4", ArduPilot -> "ardupilot", else "paper")
+    structure: str = "auto"
+    ki: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # velocity-loop I [1/s^2]
+    kd: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # velocity-loop D [1]
+    vel_max: list = field(default_factory=lambda: [math.inf, math.inf, math.inf])  # horizontal, up, down [m/s]
+    accel_max_xy: float = math.inf  # [m/s^2]
+    jerk_max_xy: float = math.inf  # [m/s^3]
+    att_p: Optional[list] = None  # roll, pitch angle P [rad/s per rad], as the autopilot has them
+    acc_z_p: Optional[float] = None  # ArduPilot's vertical acceleration loop (PSC_ACCZ_P, _I), raw
+    acc_z_i: Optional[float] = None
+    params: bool = True  # read the model's parameters from the vehicle (false: this file only)
 
 
 @dataclass
@@ -131,6 +152,9 @@ def _section(cls, table: dict, name: str):
         raise ConfigError(f"[{name}]: {exc}") from None
 
 
+STRUCTURES = ("auto",) + VehicleModel.STRUCTURES
+
+
 @dataclass
 class GuardConfig:
     vehicle: VehicleSection = field(default_factory=VehicleSection)
@@ -141,16 +165,22 @@ class GuardConfig:
     compensation: CompensationSection = field(default_factory=CompensationSection)
     design: DesignSection = field(default_factory=DesignSection)
     source: Optional[str] = None
+    #: the keys the user set ("section.key"): they override what the vehicle reports
+    explicit: frozenset = frozenset()
 
     # -- construction ------------------------------------------------------------
     @classmethod
-    def from_dict(cls, doc: dict, source: Optional[str] = None) -> "GuardConfig":
+    def from_dict(cls, doc: dict, source: Optional[str] = None,
+                  explicit: Optional[frozenset] = None) -> "GuardConfig":
+        """``explicit`` None: the keys ``doc`` sets are the explicit ones."""
         extra = set(doc) - set(SECTIONS)
         if extra:
             raise ConfigError(f"unknown section(s): {', '.join(sorted(extra))} "
                               f"(known: {', '.join(SECTIONS)})")
         kw = {name: _section(c, doc.get(name, {}), name) for name, c in SECTIONS.items()}
-        cfg = cls(**kw, source=source)
+        if explicit is None:
+            explicit = frozenset(f"{name}.{k}" for name, table in doc.items() for k in table)
+        cfg = cls(**kw, source=source, explicit=frozenset(explicit))
         cfg.validate()
         return cfg
 
@@ -171,10 +201,35 @@ class GuardConfig:
         return cls.from_dict(doc, str(p))
 
     def updated(self, section: str, **values) -> "GuardConfig":
-        """A copy with some values of one section replaced (validated again)."""
+        """A copy with some values of one section replaced (validated again); the user
+        chose them (a command-line option), so they become explicit."""
         doc = self.to_dict()
         doc[section].update(values)
-        return GuardConfig.from_dict(doc, self.source)
+        return GuardConfig.from_dict(doc, self.source,
+                                     self.explicit | {f"{section}.{k}" for k in values})
+
+    def with_vehicle(self, values: dict) -> "GuardConfig":
+        """A copy with [vehicle] values a vehicle reported (``vehicle_params.model_values``,
+        and ``structure``); they do not become explicit.  ``ConfigError`` if they do not
+        validate (a vehicle reporting a gain of 0)."""
+        doc = self.to_dict()
+        doc["vehicle"].update(values)
+        return GuardConfig.from_dict(doc, self.source, self.explicit)
+
+    def is_explicit(self, section: str, key: str) -> bool:
+        return f"{section}.{key}" in self.explicit
+
+    def resolved_structure(self, mav_autopilot: Optional[int] = None) -> str:
+        """The controller structure in force: the file's, or for "auto" the one the
+        vehicle's HEARTBEAT autopilot implies ("paper" while it is not known)."""
+        s = self.vehicle.structure
+        if s != "auto":
+            return s
+        if mav_autopilot is None:
+            return "paper"
+        from .vehicle_params import autopilot_name
+
+        return autopilot_name(mav_autopilot)
 
     def to_dict(self) -> dict:
         out = {}
@@ -197,6 +252,35 @@ class GuardConfig:
             raise ConfigError("vehicle.lag_wn must be >= 0 and vehicle.lag_zeta > 0")
         if not 0 < v.max_tilt_deg < 90:
             raise ConfigError("vehicle.max_tilt_deg must be between 0 and 90 degrees")
+        if v.structure not in STRUCTURES:
+            raise ConfigError(f"vehicle.structure must be one of {', '.join(STRUCTURES)}, got {v.structure!r}")
+        v.ki = _vec(v.ki, 3, "vehicle.ki")
+        v.kd = _vec(v.kd, 3, "vehicle.kd")
+        if min(v.ki) < 0 or min(v.kd) < 0:
+            raise ConfigError("vehicle.ki and vehicle.kd must be >= 0")
+        v.vel_max = _vec(v.vel_max, 3, "vehicle.vel_max", allow_inf=True)
+        if not min(v.vel_max) > 0:
+            raise ConfigError("vehicle.vel_max must be positive (inf: no limit)")
+        for k in ("accel_max_xy", "jerk_max_xy"):
+            val = getattr(v, k)
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0:
+                raise ConfigError(f"vehicle.{k} must be a positive number (inf: no limit), got {val!r}")
+            setattr(v, k, float(val))
+        if v.att_p is not None:
+            v.att_p = _vec(v.att_p, 2, "vehicle.att_p")
+            if min(v.att_p) < 0:
+                raise ConfigError("vehicle.att_p (roll, pitch) must be >= 0")
+        for k in ("acc_z_p", "acc_z_i", "az_min"):
+            val = getattr(v, k)
+            if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float))
+                                    or not math.isfinite(val)):
+                raise ConfigError(f"vehicle.{k} must be a finite number, got {val!r}")
+        if not isinstance(v.az_max, (int, float)) or isinstance(v.az_max, bool) or not math.isfinite(v.az_max):
+            raise ConfigError(f"vehicle.az_max must be a finite number, got {v.az_max!r}")
+        if v.az_min is not None and not v.az_min < v.az_max:
+            raise ConfigError("vehicle.az_min must be below vehicle.az_max (NED: up is negative)")
+        if not isinstance(v.params, bool):
+            raise ConfigError(f"vehicle.params must be true or false, got {v.params!r}")
         if d.D is not None:
             try:
                 D = np.array(d.D, dtype=float)
@@ -238,9 +322,13 @@ class GuardConfig:
         return np.vstack([np.diag(d.D_p), np.diag(d.D_v)])
 
     def vehicle_model(self) -> VehicleModel:
+        """The model of [vehicle]; a structure of "auto" that no vehicle resolved yet
+        (``with_vehicle``) is the paper's Eq. 5."""
         v, d = self.vehicle, self.disturbance
         return VehicleModel(kp=v.kp, kv=v.kv, D=self.D, dd_lower=d.lower, dd_upper=d.upper,
-                            lag=ResponseLag(tuple(v.lag_wn), tuple(v.lag_zeta)))
+                            lag=ResponseLag(tuple(v.lag_wn), tuple(v.lag_zeta)),
+                            structure=self.resolved_structure(), ki=v.ki, kd=v.kd, vel_max=v.vel_max,
+                            accel_max_xy=v.accel_max_xy, jerk_max_xy=v.jerk_max_xy)
 
     def envelope(self) -> Optional[Envelope]:
         v = self.vehicle
