@@ -74,6 +74,12 @@ class FrameArray:
             setattr(self, name, getattr(self, name)[:n])
 
     @property
+    def known(self) -> np.ndarray:
+        """The frames whose msgid has a CRC_EXTRA here (the others' CRC cannot be checked)."""
+        mid = self.msgid
+        return (mid < 1 << 16) & (_EXTRA[np.minimum(mid, (1 << 16) - 1)] >= 0)
+
+    @property
     def signed(self) -> np.ndarray:
         return self.v2 & (self.flags & 1 == 1)
 

@@ -23,10 +23,22 @@ reader: it has yielded every record before it and raises ``TlogError`` whose
 offset 0 (a random 8-byte prefix is plausible with probability ~2e-4 and must
 then be followed by a marker and a frame that fits).
 
-``TlogReader(..., resync=True)`` goes on after a bad record the way pymavlink
-does (it scans for a timestamp within three days of the last good one), but it
-only resumes at a record whose frame is CRC-verified; every skipped byte run is
-reported in ``reader.gaps``.
+``TlogReader(..., resync=True)`` goes on after a bad record, as pymavlink does
+(``mavutil.mavlogfile``: a frame that fails is BAD_DATA and its bytes are consumed;
+after BAD_DATA, ``scan_timestamp`` moves byte by byte to a timestamp within three
+days of the last good one; the generated parser's ``__parse_char_legacy`` skips to
+the next 0xFE / 0xFD), with two rules of its own:
+
+1. a run of whole records whose frames fail (another dialect's CRC_EXTRA, a bad
+   CRC), each with a plausible timestamp within three days of the good record that
+   ends the run, is skipped record by record: the structure held (``_skip_run``);
+2. otherwise it scans from the byte after the bad record's start for the next start
+   marker whose 8 preceding bytes are a timestamp within three days of the last good
+   record's and whose frame is CRC-verified (``_scan``); only there does it resume, so
+   noise never yields frames.
+
+Every skipped run is reported in ``reader.gaps`` with its kind (``TlogGap``);
+``error`` is then only where no record follows to the end of the file.
 
 Durability (``TlogWriter``).  Records are assembled in memory and written with
 one ``write`` system call per batch of whole records, so the file on disk ends at
@@ -52,6 +64,7 @@ import time
 from typing import BinaryIO, Iterator, NamedTuple, Optional, Union
 
 from mavguard.protocol import CrcStatus, Frame, split
+from mavguard.protocol.crc import CRC_EXTRA, TABLE, x25
 
 from ._signals import DeferredClose, signals_deferred
 from .errors import TlogError
@@ -63,6 +76,8 @@ __all__ = [
     "TlogWriter",
     "TlogReader",
     "TlogGap",
+    "GAP_KINDS",
+    "RESYNC_WINDOW_US",
     "iter_tlog",
 ]
 
@@ -72,8 +87,8 @@ TLOG_TIME_MAX_US = 4_102_444_800 * 1_000_000
 MAVPROXY_LINK_OUT = 3
 #: Largest record: timestamp + v2 header + 255 payload bytes + CRC + signature.
 _MAX_RECORD = 8 + 10 + 255 + 2 + 13
-#: pymavlink's resync window (``mavlogfile.scan_timestamp``).
-_RESYNC_WINDOW_US = 3 * 24 * 3600 * 1_000_000
+#: pymavlink's resync window (``mavutil.mavlogfile.scan_timestamp``: 3 days).
+RESYNC_WINDOW_US = 3 * 24 * 3600 * 1_000_000
 _BLOCK = 1 << 20
 
 _pack_t = struct.Struct(">Q").pack
@@ -248,11 +263,25 @@ class TlogWriter(DeferredClose):
 
 
 class TlogGap(NamedTuple):
-    """A byte run the resynchronising reader skipped."""
+    """A byte run the resynchronising reader skipped.
+
+    ``kind``: "other_dialect" (one whole record whose frame's CRC matches another
+    CRC_EXTRA than this dialect's for its msgid: a message of an older or other
+    dialect; ``msgid`` and ``crc_extra`` say which), "corrupt" (one whole record whose
+    frame fails its CRC or flags, or whose timestamp is implausible, the records
+    around it intact), "truncated" (a record whose frame is cut: the next record
+    starts inside it) or "garbage" (bytes that are no record).
+    """
 
     offset: int
     length: int
     reason: str
+    kind: str = "garbage"
+    msgid: Optional[int] = None
+    crc_extra: Optional[int] = None
+
+
+GAP_KINDS = ("other_dialect", "corrupt", "truncated", "garbage")
 
 
 class _Source:
@@ -318,8 +347,116 @@ def check_record(buf: bytes, p: int, avail: int, max_t: int):
     return t, end, None
 
 
-def _resync(src: _Source, last_t: Optional[int], max_t: int) -> bool:
-    """Advance ``src.pos`` to the next record with a CRC-verified frame; False at EOF."""
+def near(t: int, ref: Optional[int]) -> bool:
+    """``t`` within pymavlink's resync window (3 days) of ``ref`` (any ``t`` without one)."""
+    return ref is None or abs(t - ref) <= RESYNC_WINDOW_US
+
+
+def record_head(buf, p: int, avail: int, max_t: int) -> Optional[tuple[int, int]]:
+    """``(t_us, end)`` when ``buf[p:]`` starts like a record -- a plausible timestamp, a
+    start marker, a frame that fits in ``avail`` -- whatever its frame's CRC; else None."""
+    if avail < 11:
+        return None
+    (t,) = _unpack_t(buf, p)
+    flen = _frame_len(buf, p + 8)
+    if t > max_t or flen < 0 or 8 + flen > avail:
+        return None
+    return t, p + 8 + flen
+
+
+_INV_T8 = {v >> 8: i for i, v in enumerate(TABLE)}  # the high bytes of the table are distinct
+
+
+def other_crc_extra(frame: bytes) -> Optional[int]:
+    """The CRC_EXTRA, other than this dialect's, under which ``frame``'s CRC is right, or None.
+
+    The CRC is the x25 of the header after the marker and the payload, then one step
+    with CRC_EXTRA; for a given state exactly one extra byte gives a stored CRC, so a
+    frame of another dialect's definition (same msgid, another CRC_EXTRA) is told from
+    one corrupted in transit.  A corrupted frame passes with probability 1/256.
+    """
+    if len(frame) < 8 or frame[0] not in (0xFD, 0xFE) or (frame[0] == 0xFD and frame[2] & 0xFE):
+        return None
+    hl = 10 if frame[0] == 0xFD else 6
+    stop = hl + frame[1]
+    if stop + 2 > len(frame):
+        return None
+    msgid = frame[7] | frame[8] << 8 | frame[9] << 16 if hl == 10 else frame[5]
+    mine = CRC_EXTRA.get(msgid)
+    if mine is None:
+        return None
+    c = x25(frame[1:stop])
+    want = frame[stop] | frame[stop + 1] << 8
+    i = _INV_T8.get((want ^ (c >> 8)) >> 8)
+    if i is None or (c >> 8) ^ TABLE[i] != want:
+        return None
+    extra = i ^ (c & 0xFF)
+    return None if extra == mine else extra
+
+
+def skipped_record(buf, p: int, end: int, offset: int, reason: str) -> TlogGap:
+    """The gap for one whole record at ``buf[p:end]`` (file offset ``offset``) skipped for ``reason``."""
+    frame = bytes(buf[p + 8:end])
+    extra = other_crc_extra(frame)
+    if extra is None:
+        return TlogGap(offset, end - p, reason, "corrupt")
+    msgid = frame[7] | frame[8] << 8 | frame[9] << 16 if frame[0] == 0xFD else frame[5]
+    return TlogGap(offset, end - p, f"msgid {msgid} with CRC_EXTRA {extra}, not {CRC_EXTRA[msgid]}",
+                   "other_dialect", msgid, extra)
+
+
+def gap_kind(head: bytes, length: int) -> str:
+    """What a scan skipped, from its first 11 bytes ``head`` and its ``length``: one whole
+    record ("corrupt": it ends where the next good record starts), a record cut by the
+    next one ("truncated") or bytes that are no record ("garbage")."""
+    if len(head) < 11 or head[8] not in (0xFD, 0xFE):
+        return "garbage"
+    rec = 8 + _frame_len(head, 8)
+    if rec == length:
+        return "corrupt"
+    return "truncated" if rec > length and _unpack_t(head, 0)[0] <= TLOG_TIME_MAX_US else "garbage"
+
+
+def resync_candidate(buf, q: int, avail: int, last_t: Optional[int], max_t: int) -> bool:
+    """Where a scan may resume: a record at ``buf[q]`` whose timestamp is within the
+    resync window of the last good record's and whose frame is CRC-verified."""
+    t, end, _ = check_record(buf, q, avail, max_t)
+    return t is not None and near(t, last_t) and split(buf[q + 8:end])[0].crc_status is CrcStatus.OK
+
+
+def _skip_run(src: _Source, last_t: Optional[int], max_t: int) -> Optional[list]:
+    """At a bad record: the run of whole records with bad frames up to the next good record
+    (or the exact end of the file), each a plausible record whose timestamp is within the
+    resync window of that good record's (of ``last_t`` at the end), as gaps; ``src.pos``
+    then at the good record.  None (``src.pos`` unchanged) when the bytes are not such a run."""
+    r, run = 0, []
+    while True:
+        avail = src.ensure(r + _MAX_RECORD)
+        buf, p0 = src.buf, src.pos
+        left = avail - r
+        if left == 0:
+            ref = last_t
+            break
+        t, _, reason = check_record(buf, p0 + r, left, max_t)
+        if t is not None:
+            ref = t
+            break
+        head = record_head(buf, p0 + r, left, max_t)
+        if head is None:
+            return None
+        run.append((r, head, reason))
+        r = head[1] - p0
+    if not all(near(head[0], ref) for _, head, _ in run):
+        return None
+    off = src.offset
+    gaps = [skipped_record(buf, p0 + ri, head[1], off + ri, reason) for ri, head, reason in run]
+    src.pos = p0 + r
+    return gaps
+
+
+def _scan(src: _Source, last_t: Optional[int], max_t: int) -> bool:
+    """Advance ``src.pos`` past a bad record to the next ``resync_candidate``, byte by byte
+    from the next start marker on as pymavlink's parser does; False at EOF."""
     src.pos += 1
     while True:
         avail = src.ensure(_MAX_RECORD)
@@ -338,15 +475,11 @@ def _resync(src: _Source, last_t: Optional[int], max_t: int) -> bool:
             src.ensure(_MAX_RECORD + 8)
             continue
         k = b if a < 0 or (0 <= b < a) else a
-        q = k - 8
-        src.pos = q
+        src.pos = k - 8
         avail = src.ensure(_MAX_RECORD)
-        buf, q = src.buf, src.pos
-        t, end, _ = check_record(buf, q, avail, max_t)
-        if t is not None and (last_t is None or abs(t - last_t) <= _RESYNC_WINDOW_US):
-            if split(buf[q + 8 : end])[0].crc_status is CrcStatus.OK:
-                return True
-        src.pos = q + 1
+        if resync_candidate(src.buf, src.pos, avail, last_t, max_t):
+            return True
+        src.pos += 1
 
 
 class _Progress:
@@ -377,12 +510,18 @@ def _read_file(f, path, resync, gaps, max_t, progress: _Progress) -> Iterator[tu
         t, end, reason = check_record(buf, p, avail, max_t)
         if t is None:
             start = src.offset
-            truncated = reason.startswith("truncated") and src.eof
-            if resync and not truncated:
-                if _resync(src, last_t, max_t):
-                    gaps.append(TlogGap(start, src.offset - start, reason))
+            if resync:
+                run = _skip_run(src, last_t, max_t)
+                if run is not None:
+                    gaps += run
                     continue
-                reason = f"{reason}; no valid record after it (scanned {src.offset - start} bytes)"
+                head = bytes(src.buf[src.pos:src.pos + 11])
+                if _scan(src, last_t, max_t):
+                    length = src.offset - start
+                    gaps.append(TlogGap(start, length, reason, gap_kind(head, length)))
+                    continue
+                if not reason.startswith("truncated"):
+                    reason = f"{reason}; no valid record after it (scanned {src.offset - start} bytes)"
             raise TlogError(start, reason, path, progress.records)
         frame = buf[p + 8 : end]
         src.pos = end
@@ -409,9 +548,11 @@ class TlogReader:
     After the loop, ``error`` is None for a complete file or the ``TlogError``
     that ended it; ``count`` is the number of records yielded and ``offset`` the
     end of the last one.  With ``resync=True`` a bad record does not end the
-    loop: the reader skips to the next record with a CRC-verified frame and a
-    timestamp within three days of the last good one, and lists what it skipped
-    in ``gaps``; ``error`` is then only a truncated tail (or garbage to the end).
+    loop: the reader skips whole records whose frames fail while the structure
+    holds, else scans to the next record with a CRC-verified frame and a timestamp
+    within three days of the last good one (the module's docstring), and lists what
+    it skipped in ``gaps``; ``error`` is then only a truncated tail (or bytes with no
+    record up to the end).
     """
 
     def __init__(self, source: Union[PathLike, BinaryIO], *, resync: bool = False,

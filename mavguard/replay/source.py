@@ -47,7 +47,16 @@ from ..protocol.messages import DECODERS, SetPositionTargetLocalNed, decode
 from ..proxy.clock import seconds
 from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram
 from ..proxy.guard import VEHICLE_INTEREST
-from ..recording.tlog import TLOG_TIME_MAX_US, check_record
+from ..recording.tlog import (
+    _MAX_RECORD,
+    TLOG_TIME_MAX_US,
+    TlogGap,
+    check_record,
+    gap_kind,
+    near,
+    resync_candidate,
+    skipped_record,
+)
 
 __all__ = ["ReplayError", "SourceInfo", "batched", "detect_format", "events", "mcap_metadata", "GUARD_IDENTITY"]
 
@@ -74,8 +83,14 @@ class SourceInfo:
     frames_v1: int = 0
     frames_v2: int = 0
     signed: int = 0
-    garbage: int = 0
+    garbage: int = 0  # tlog: byte runs that are no record; MCAP: non-frame runs in frames
     rewritten: int = 0
+    # what a tlog's reading skipped or could not verify (TlogGap kinds; docs/replay.md, Real logs)
+    corrupt: int = 0  # whole records: bad CRC or flags (no other CRC_EXTRA fits), or timestamp
+    truncated: int = 0  # records cut by the next one
+    other_dialect: dict = field(default_factory=dict)  # msgid -> frames of another CRC_EXTRA
+    unknown_ids: dict = field(default_factory=dict)  # msgid -> frames of ids the dialect lacks
+    skipped_bytes: int = 0
     links: dict = field(default_factory=dict)
     wall_start: Optional[float] = None
     wall_end: Optional[float] = None
@@ -127,18 +142,11 @@ def _stamp(info: SourceInfo, wall: float) -> None:
 
 # -- tlog -----------------------------------------------------------------------------
 
-def _tlog_index(info: SourceInfo) -> tuple[FrameArray, np.ndarray]:
-    """The file's frames and their timestamps, up to where ``TlogReader`` stops."""
-    n = info.size
-    buf = bytearray(n + PAD)
-    with open(info.path, "rb") as f:
-        got = f.readinto(memoryview(buf)[:n])
-    if got != n:
-        raise ReplayError(f"{info.path}: the file changed while it was read")
-    # the records, as far as their lengths chain (the frames are checked below)
+def _chain(buf, p: int, n: int) -> tuple[list, int]:
+    """The records from ``p`` on, as far as their lengths chain (their frames are checked
+    after): their starts, and where the chain stopped (``n`` at the file's end)."""
     starts = []
     app = starts.append
-    p = 0
     lim = n - 11  # a record's length needs its first 11 bytes
     while p <= lim:
         m = buf[p + 8]
@@ -152,23 +160,125 @@ def _tlog_index(info: SourceInfo) -> tuple[FrameArray, np.ndarray]:
             break
         app(p)
         p = q
-    S = np.array(starts, dtype=np.int64)
-    fr = FrameArray(buf, S + 8)
-    B = fr.B
+    return starts, p
+
+
+def _timestamps(B: np.ndarray, S: np.ndarray) -> np.ndarray:
     ts = np.zeros(S.size, np.uint64)
     for k in range(8):
         ts = ts << np.uint64(8) | B[S + k].astype(np.uint64)
+    return ts
+
+
+def _segment(buf, n: int, p: int, last_t, gaps: list):
+    """One stretch of records from ``p``, checked at once: (the frames, their timestamps,
+    which to keep, where a scan must start or None, the last good timestamp).  A run of
+    bad records that ``TlogReader(resync=True)`` skips whole (``_skip_run``: each a
+    plausible record within the resync window of the good record after it) is skipped
+    here too; the first bad record that is not in such a run ends the stretch."""
+    starts, stop = _chain(buf, p, n)
+    S = np.array(starts, dtype=np.int64)
+    fr = FrameArray(buf, S + 8)
+    ts = _timestamps(fr.B, S)
     good = (ts <= np.uint64(TLOG_TIME_MAX_US)) & fr.valid(np.arange(S.size))
-    bad = np.flatnonzero(~good)
-    R = int(bad[0]) if bad.size else S.size
-    stop = int(S[R]) if R < S.size else p
-    if stop < n:  # where the reader stops, and why (in its own words)
-        t, _, reason = check_record(bytes(buf[stop:n]), 0, n - stop, TLOG_TIME_MAX_US)
+    keep = good.copy()
+    bad = np.flatnonzero(~good).tolist()
+    R = S.size
+    i = 0
+    while i < len(bad):
+        a = b = bad[i]
+        while i + 1 < len(bad) and bad[i + 1] == b + 1:
+            i += 1
+            b += 1
+        i += 1
+        g = b + 1
+        if g < R:
+            ref = int(ts[g])
+        elif stop == n:
+            ref = int(ts[a - 1]) if a else last_t
+        else:
+            R = a  # the run reaches the chain's break: scan from its first record
+            break
+        run = [int(t) for t in ts[a:g].tolist()]
+        if not all(t <= TLOG_TIME_MAX_US and near(t, ref) for t in run):
+            R = a
+            break
+        for k in range(a, g):
+            o = int(S[k])
+            _, _, reason = check_record(buf, o, n - o, TLOG_TIME_MAX_US)
+            gaps.append(skipped_record(buf, o, o + 8 + int(fr.length[k]), o, reason))
+    kept = np.flatnonzero(keep[:R])
+    if kept.size:
+        last_t = int(ts[kept[-1]])
+    scan_at = int(S[R]) if R < S.size else (stop if stop < n else None)
+    return fr, ts, kept, scan_at, last_t
+
+
+def _scan(buf, n: int, p: int, last_t) -> int:
+    """From a bad record at ``p``: the next ``resync_candidate``, byte by byte from the next
+    start marker on (``TlogReader``'s scan, on the whole file in memory), or -1."""
+    q = p + 1
+    while q + 16 <= n:
+        a = buf.find(b"\xfd", q + 8, n)
+        b = buf.find(b"\xfe", q + 8, n)
+        if a < 0 and b < 0:
+            return -1
+        q = (b if a < 0 or (0 <= b < a) else a) - 8
+        if resync_candidate(buf, q, min(n - q, _MAX_RECORD), last_t, TLOG_TIME_MAX_US):
+            return q
+        q += 1
+    return -1
+
+
+def _tlog_index(info: SourceInfo) -> tuple[FrameArray, np.ndarray]:
+    """The file's good records, their frames and timestamps, read the way
+    ``TlogReader(resync=True)`` reads them: what it skips is counted in ``info``; where no
+    record follows to the end, ``info.error``."""
+    n = info.size
+    buf = bytearray(n + PAD)
+    with open(info.path, "rb") as f:
+        got = f.readinto(memoryview(buf)[:n])
+    if got != n:
+        raise ReplayError(f"{info.path}: the file changed while it was read")
+    gaps: list = []
+    parts = []
+    p, last_t = 0, None
+    while True:
+        fr, ts, kept, scan_at, last_t = _segment(buf, n, p, last_t, gaps)
+        parts.append((fr, ts, kept))
+        if scan_at is None:
+            break
+        t, _, reason = check_record(buf, scan_at, n - scan_at, TLOG_TIME_MAX_US)
         if t is not None:  # the reader would read on: the index missed a rule
-            raise AssertionError(f"tlog record at {stop}: the reader reads it, the index did not")
-        info.error, info.error_offset = reason, stop
-    fr.take(R)
-    return fr, ts[:R]
+            raise AssertionError(f"tlog record at {scan_at}: the reader reads it, the index did not")
+        q = _scan(buf, n, scan_at, last_t)
+        if q < 0:
+            if not reason.startswith("truncated"):
+                reason = f"{reason}; no valid record after it (scanned {n - scan_at} bytes)"
+            info.error, info.error_offset = reason, scan_at
+            break
+        head = bytes(buf[scan_at:min(scan_at + 11, n)])
+        gaps.append(TlogGap(scan_at, q - scan_at, reason, gap_kind(head, q - scan_at)))
+        p = q
+    _count_gaps(info, gaps)
+    if len(parts) == 1 and parts[0][2].size == len(parts[0][0]):
+        return parts[0][0], parts[0][1]  # a clean file: the one pass's arrays
+    S = np.concatenate([f.off[k] for f, _, k in parts]) - 8
+    return FrameArray(buf, S + 8), np.concatenate([t[k] for _, t, k in parts])
+
+
+def _count_gaps(info: SourceInfo, gaps: list) -> None:
+    """What was skipped, by kind (``TlogGap.kind``), into ``info``."""
+    for g in gaps:
+        info.skipped_bytes += g.length
+        if g.kind == "other_dialect":
+            info.other_dialect[g.msgid] = info.other_dialect.get(g.msgid, 0) + 1
+        elif g.kind == "corrupt":
+            info.corrupt += 1
+        elif g.kind == "truncated":
+            info.truncated += 1
+        else:
+            info.garbage += 1
 
 
 def _tlog(info: SourceInfo, progress) -> Iterator:
@@ -196,6 +306,10 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
     info.frames_v2 = int((fr.v2 & keep).sum())
     info.frames_v1 = int(keep.sum()) - info.frames_v2
     info.signed = int((fr.signed & keep).sum())
+    unknown = fr.msgid[~fr.known]  # read as records, their CRC unverified (pymavlink's UNKNOWN_n)
+    if unknown.size:
+        ids, cnt = np.unique(unknown, return_counts=True)
+        info.unknown_ids = dict(zip(ids.tolist(), cnt.tolist()))
     guard_sp = sp & (link == 3) & (fr.sysid == GUARD_IDENTITY[0]) & (fr.compid == GUARD_IDENTITY[1])
     wanted = np.isin(fr.msgid, np.array(sorted(VEHICLE_INTEREST))) & ~sp
     take = np.flatnonzero((wanted | sp) & keep)

@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from mavguard.protocol import build_frame, decode, sign_frame, split
+from mavguard.protocol import CrcStatus, build_frame, decode, sign_frame, split
 from mavguard.protocol.messages import (
     Attitude,
     CommandAck,
@@ -35,8 +35,9 @@ class Pass:
 
 def oracle_events(path):
     """The per-record reading the vectorised tlog reader replaces: ``TlogReader`` record by
-    record, ``split``, and the events built from the bytes as the forwarding loop builds
-    them (the guard decodes them), with the recorder's link rules."""
+    record (resynchronising, its gaps counted by kind), ``split``, and the events built from
+    the bytes as the forwarding loop builds them (the guard decodes them), with the
+    recorder's link rules."""
     from mavguard.recording import TlogReader
 
     info = SourceInfo(str(path), "tlog", os.path.getsize(path))
@@ -44,13 +45,15 @@ def oracle_events(path):
     def counted(raw):
         items = split(raw)
         for it in items:
+            if it.crc_status is CrcStatus.UNKNOWN:
+                info.unknown_ids[it.msgid] = info.unknown_ids.get(it.msgid, 0) + 1
             info.frames_v1 += it.version == 1
             info.frames_v2 += it.version == 2
             info.signed += it.signed
         return items
 
     def gen():
-        reader = TlogReader(str(path))
+        reader = TlogReader(str(path), resync=True)
         held = None  # a link-1 setpoint waiting for its forwarded form
         for t_us, raw in reader:
             info.records += 1
@@ -84,6 +87,12 @@ def oracle_events(path):
             yield gcs_datagram(held[1], held[0], int(held[0] * 1e9))
         if reader.error is not None:
             info.error, info.error_offset = reader.error.reason, reader.error.offset
+        for g in reader.gaps:
+            info.skipped_bytes += g.length
+            if g.kind == "other_dialect":
+                info.other_dialect[g.msgid] = info.other_dialect.get(g.msgid, 0) + 1
+            else:
+                setattr(info, g.kind, getattr(info, g.kind) + 1)
 
     return info, batched(gen())
 
@@ -170,21 +179,28 @@ def test_a_tlog_that_breaks_part_way(synth, tmp_path):
     cut.write_bytes(data[: len(data) // 2 + 5])
     f = same(cut)
     assert f.info.error and f.info.error_offset < len(data) // 2 + 5
-    # a flipped bit in the payload of record 1000: a bad CRC where the reader stops
+    # damage in the middle is skipped and counted, the records after it are read
     ends = np.cumsum([8 + len(raw) for _, raw in iter_tlog(str(synth["clean"]))])
+    total = ends.size
+    # a flipped bit in the payload of record 1000: a bad CRC, one whole record skipped
     bad = bytearray(data)
     bad[int(ends[999]) + 8 + 12] ^= 0x10
     p = tmp_path / "bad.tlog"
     p.write_bytes(bytes(bad))
     f = same(p)
-    assert "CRC" in f.info.error and f.info.records == 1000 and f.info.error_offset == ends[999]
+    assert f.info.error is None and f.info.records == total - 1 and f.info.corrupt == 1
     # an implausible timestamp (past 2100) on record 1500
     p.write_bytes(data[:int(ends[1499])] + b"\xff" + data[int(ends[1499]) + 1:])
     f = same(p)
-    assert "implausible" in f.info.error and f.info.records == 1500
-    # bytes inserted: the record after them is not one
+    assert f.info.error is None and f.info.records == total - 1 and f.info.corrupt == 1
+    # bytes inserted between records: a garbage run, every record read
+    p.write_bytes(data[:int(ends[300])] + b"\x00\x01\x02" + data[int(ends[300]):])
+    f = same(p)
+    assert f.info.records == total and f.info.garbage == 1 and f.info.skipped_bytes == 3
+    # bytes inserted inside a record: that record is cut by the next one
     p.write_bytes(data[:5000] + b"\x00\x01\x02" + data[5000:])
-    assert same(p).info.error is not None
+    f = same(p)
+    assert f.info.error is None and f.info.records >= total - 2
 
 
 def test_files_without_a_vehicle(tmp_path):
@@ -426,19 +442,22 @@ def test_mcap_message_indexes_are_only_a_hint(tmp_path):
                                   equal_nan=True), name
 
 
-def test_a_bad_crc_anywhere_is_where_the_reader_stops(tmp_path):
-    """One flipped bit in frames of every length and start position: the same stop, the same calls."""
+def test_a_bad_crc_anywhere_is_skipped_and_the_rest_read(tmp_path):
+    """One flipped bit in frames of every length and start position: the same records and
+    calls as the per-record reading; the damaged record skipped, the ones after it read."""
     recs = _Gen(3, 400).records()
     body = [struct.pack(">Q", (t & ~3) | ln) + raw for t, ln, raw in recs]
-    stops = 0
+    whole = 0
     for k in range(60, 400, 23):
         raw = bytearray(body[k])
         raw[8 + 1 + int(k % 7)] ^= 0x04  # a header or payload byte after the marker
         path = tmp_path / f"bad{k}.tlog"
         path.write_bytes(b"".join(body[:k]) + bytes(raw) + b"".join(body[k + 1:]))
         f = same(path)
-        stops += f.info.error_offset == len(b"".join(body[:k]))  # not when it became another dialect's msgid
-    assert stops >= 10
+        assert f.info.error is None and f.info.records >= len(body) - 2, (k, f.info)
+        # one whole record skipped (not when the bit made it another msgid, or a length)
+        whole += f.info.records == len(body) - 1 and f.info.corrupt + len(f.info.other_dialect) == 1
+    assert whole >= 10
 
 
 # -- live recordings ------------------------------------------------------------------------
