@@ -6,10 +6,11 @@
     mavguard proxy     the guard as a UDP proxy between a GCS and a vehicle
     mavguard demo      fly the paper's circle through attacker and guard, monitoring then compensating
     mavguard replay    a recorded .tlog or MCAP through the same detector, offline
+    mavguard evaluate  seeded random flights through the guard against the mock vehicle, in process
 
 This module only dispatches: each command owns its parser and its handler (its
 ``add_*(sub)`` sets ``func``) in ``commands.py`` (sim, design, identify),
-``proxy/daemon.py``, ``demo.py`` or ``replay/cli.py``, and the helpers they share live
+``proxy/daemon.py``, ``demo.py``, ``replay/cli.py`` or ``evaluate/cli.py``, and the helpers they share live
 in ``mavguard.options``, so no command imports this module back.
 
 A user mistake (a bad file, a bad option) prints one line on stderr and exits 2;
@@ -23,12 +24,13 @@ import sys
 
 from .commands import add_design, add_identify, add_sim
 from .demo import add_parser as add_demo
+from .evaluate.cli import add_parser as add_evaluate
 from .options import EXIT_USAGE, UserError, fail
 from .proxy.daemon import add_parser as add_proxy
 from .replay.cli import add_parser as add_replay
 
 #: the commands in the order ``mavguard --help`` lists them
-COMMANDS = (add_sim, add_design, add_identify, add_proxy, add_demo, add_replay)
+COMMANDS = (add_sim, add_design, add_identify, add_proxy, add_demo, add_replay, add_evaluate)
 
 
 def build_parser() -> argparse.ArgumentParser:
