@@ -109,8 +109,11 @@ def _vehicle_parser(sub) -> None:
     p.add_argument("--scenario", metavar="NAME_OR_FILE",
                    help="scenario TOML (a file, or a name in configs/scenarios): plant, vehicle "
                         "parameters, AUD schedule and noise; with --airborne the start is p_d(0)")
-    p.add_argument("--plant", choices=("rigid-body", "point-mass"), default=None,
-                   help="plant model (default: the scenario's, else rigid-body)")
+    p.add_argument("--plant", choices=("paper", "rigid-body", "point-mass", "px4", "arducopter"), default=None,
+                   help="the vehicle: 'paper' (= 'rigid-body': the paper's rigid body and controller), "
+                        "'point-mass' (the paper's translational model), 'px4' (PX4 v1.14's multicopter "
+                        "controller on an x500, docs/mock_px4.md), 'arducopter' (ArduCopter's); default: "
+                        "the scenario's, else the face's stock vehicle (px4 -> px4, ardupilot -> arducopter)")
     p.add_argument("--airborne", action="store_true",
                    help="start armed and hovering at --initial-position (PX4: HOLD mode, ArduPilot: "
                         "GUIDED) instead of landed and disarmed on the ground")
@@ -133,10 +136,12 @@ def _vehicle_parser(sub) -> None:
     p.add_argument("--sigma-p", type=float, default=None, help="telemetry position noise std [m]")
     p.add_argument("--sigma-v", type=float, default=None, help="telemetry velocity noise std [m/s]")
     p.add_argument("--sigma-att", type=float, default=None, help="telemetry attitude noise std [rad]")
-    p.add_argument("--kp", metavar="X,Y,Z", help="position gains kp (Eq. 5, positive; default paper 6,6,6)")
-    p.add_argument("--kv", metavar="X,Y,Z", help="velocity gains kv (Eq. 5, positive; default paper 8,8,15)")
+    p.add_argument("--kp", metavar="X,Y,Z", help="position gains kp (Eq. 5, positive; default paper 6,6,6; "
+                                                 "paper plants only, a stock plant takes --param)")
+    p.add_argument("--kv", metavar="X,Y,Z", help="velocity gains kv (Eq. 5, positive; default paper 8,8,15; "
+                                                 "paper plants only)")
     p.add_argument("--max-tilt-deg", type=float, default=None,
-                   help="tilt limit of the attitude target (default: none, as in the paper)")
+                   help="tilt limit of the attitude target (paper plants only; default 45)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter at boot (e.g. COM_OF_LOSS_T=5); repeatable")
     p.add_argument("--home", default="47.397742,8.545594,488", metavar="LAT,LON,ALT",
@@ -157,7 +162,7 @@ def run_vehicle(args) -> int:
     from .codec import parse_signing_key
     from .dynamics import Params
     from .serve import StopFlag, serve
-    from .vehicle import Vehicle, VehicleConfig
+    from .vehicle import Vehicle, VehicleConfig, default_plant
 
     prog = "sitl-mock vehicle"
     try:
@@ -210,9 +215,15 @@ def run_vehicle(args) -> int:
 
             def splog(rec, f=splog_file):
                 f.write(json.dumps(rec) + "\n")
+        plant = args.plant or (scenario.plant if scenario else default_plant(args.autopilot))
+        if plant in ("px4", "arducopter"):
+            for flag, given in (("--kp", args.kp), ("--kv", args.kv), ("--max-tilt-deg", args.max_tilt_deg)):
+                if given is not None:
+                    raise UserError(f"{flag} sets the paper's controller; the {plant} plant takes "
+                                    f"its firmware parameters with --param NAME=VALUE")
         config = VehicleConfig(
             autopilot=args.autopilot, sysid=args.sysid, compid=args.compid,
-            plant=args.plant or (scenario.plant if scenario else "rigid-body"), params=params,
+            plant=plant, params=params,
             disturbances=DisturbanceSchedule(windows), sigma_p=sigma_p, sigma_v=sigma_v,
             sigma_att=sigma_att, seed=seed, airborne=airborne, initial_position=init,
             initial_yaw=math.radians(args.initial_yaw), ground_z=ground, speed=args.speed,

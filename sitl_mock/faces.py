@@ -55,6 +55,29 @@ class Face(ABC):
         t.add(pos_z, prm.kp[2] / prm.kv[2], REAL32, lambda _: v.update_gains())
         t.add(vel_z, prm.kv[2], REAL32, lambda _: v.update_gains())
 
+    def add_controller_params(self, t: ParamTable) -> bool:
+        """The stock flight controller's parameters (its ``PARAMS``: names, types, defaults).
+
+        A PARAM_SET goes to ``controller.set_param`` at once, and the table then holds what
+        the controller applies (it may clamp, as the firmware does).  False when the vehicle
+        flies the paper's controller, which has no firmware parameters.
+        """
+        ctl = getattr(self.v, "controller", None)
+        if ctl is None:
+            return False
+        for name, (_default, ptype, _doc) in ctl.PARAMS.items():
+            def on_set(value, n=name):
+                ctl.set_param(n, value)
+                t.lookup(n).value = ctl.get_param(n)
+            t.add(name, ctl.get_param(name), ptype, on_set)
+        return True
+
+    @staticmethod
+    def add_missing(t: ParamTable, name: str, value: float, ptype: int = REAL32, on_set=None) -> None:
+        """Add a face parameter unless the controller already serves it."""
+        if name not in t:
+            t.add(name, value, ptype, on_set)
+
     def gains(self, t: ParamTable) -> tuple[Vec3, Vec3]:
         """(kp, kv) of Eq. 5 from the parameters (x and y share the xy gains)."""
         pos_xy, vel_xy, pos_z, vel_z = self.GAIN_PARAMS
@@ -133,26 +156,29 @@ class Px4Face(Face):
     GAIN_PARAMS = ("MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_Z_P", "MPC_Z_VEL_P_ACC")
 
     def setup_params(self, t: ParamTable, prm: Params, sysid: int, compid: int) -> None:
-        self.add_gain_params(t, prm)
-        t.add("MPC_TKO_SPEED", 1.5)
-        t.add("MPC_LAND_SPEED", 0.7)
-        t.add("MPC_XY_VEL_MAX", 12.0)
-        t.add("MPC_TILTMAX_AIR", math.degrees(prm.max_tilt) if prm.max_tilt else 45.0)
-        t.add("MIS_TAKEOFF_ALT", 2.5)
-        t.add("COM_OF_LOSS_T", 1.0)
-        t.add("COM_OBL_RC_ACT", 0, INT32)
-        t.add("COM_DISARM_LAND", 2.0)
-        t.add("COM_DISARM_PRFLT", 10.0)
-        t.add("RTL_RETURN_ALT", 60.0)
-        t.add("NAV_DLL_ACT", 0, INT32)
-        t.add("COM_RC_IN_MODE", 1, INT32)
-        t.add("MAV_SYS_ID", sysid, INT32)
-        t.add("MAV_COMP_ID", compid, INT32)
-        t.add("SYS_AUTOSTART", 10016, INT32)
-        t.add("SYS_HITL", 0, INT32)
-        t.add("CAL_ACC0_ID", 1310988, INT32)
-        t.add("CAL_GYRO0_ID", 1310988, INT32)
-        t.add("CAL_MAG0_ID", 197388, INT32)
+        if not self.add_controller_params(t):
+            # the paper's controller: its gains as MPC_* (Eq. 5 as the cascade)
+            self.add_gain_params(t, prm)
+            self.add_missing(t, "MPC_XY_VEL_MAX", 12.0)
+            self.add_missing(t, "MPC_TILTMAX_AIR", math.degrees(prm.max_tilt) if prm.max_tilt else 45.0)
+        self.add_missing(t, "MPC_TKO_SPEED", 1.5)
+        self.add_missing(t, "MPC_LAND_SPEED", 0.7)
+        self.add_missing(t, "MIS_TAKEOFF_ALT", 2.5)
+        self.add_missing(t, "COM_OF_LOSS_T", 1.0)
+        self.add_missing(t, "COM_OBL_RC_ACT", 0, INT32)
+        self.add_missing(t, "COM_DISARM_LAND", 2.0)
+        self.add_missing(t, "COM_DISARM_PRFLT", 10.0)
+        self.add_missing(t, "RTL_RETURN_ALT", 60.0)
+        self.add_missing(t, "NAV_DLL_ACT", 0, INT32)
+        self.add_missing(t, "COM_RC_IN_MODE", 1, INT32)
+        self.add_missing(t, "MAV_SYS_ID", sysid, INT32)
+        self.add_missing(t, "MAV_COMP_ID", compid, INT32)
+        # 4001: gz_x500 (the stock plant's airframe); 10016: the Iris of the paper plant
+        self.add_missing(t, "SYS_AUTOSTART", 4001 if getattr(self.v, "controller", None) else 10016, INT32)
+        self.add_missing(t, "SYS_HITL", 0, INT32)
+        self.add_missing(t, "CAL_ACC0_ID", 1310988, INT32)
+        self.add_missing(t, "CAL_GYRO0_ID", 1310988, INT32)
+        self.add_missing(t, "CAL_MAG0_ID", 197388, INT32)
 
     def takeoff_speed(self) -> float:
         return self.v.params.get("MPC_TKO_SPEED")
@@ -228,27 +254,30 @@ class ArduPilotFace(Face):
 
     def setup_params(self, t: ParamTable, prm: Params, sysid: int, compid: int) -> None:
         v = self.v
-        self.add_gain_params(t, prm)
-        t.add("GUID_TIMEOUT", 3.0)
-        t.add("WPNAV_SPEED_UP", 250.0)
-        t.add("WPNAV_SPEED_DN", 150.0)
-        t.add("LAND_SPEED", 50.0)
-        t.add("PILOT_TKOFF_ALT", 0.0)
-        t.add("RTL_ALT", 1500, INT32)
-        t.add("ANGLE_MAX", int(math.degrees(prm.max_tilt) * 100) if prm.max_tilt else 3000, INT16)
-        t.add("DISARM_DELAY", 10, INT8)
-        t.add("SYSID_THISMAV", sysid, INT16)
-        t.add("SYSID_MYGCS", 255, INT16)
-        t.add("FRAME_CLASS", 1, INT8)
-        t.add("FRAME_TYPE", 1, INT8)
+        stock = self.add_controller_params(t)
+        if not stock:
+            self.add_gain_params(t, prm)
+        add = self.add_missing
+        add(t, "GUID_TIMEOUT", 3.0)
+        add(t, "WPNAV_SPEED_UP", 250.0)
+        add(t, "WPNAV_SPEED_DN", 150.0)
+        add(t, "LAND_SPEED", 50.0)
+        add(t, "PILOT_TKOFF_ALT", 0.0)
+        add(t, "RTL_ALT", 1500, INT32)
+        add(t, "ANGLE_MAX", int(math.degrees(prm.max_tilt) * 100) if prm.max_tilt else 3000, INT16)
+        self.add_missing(t, "DISARM_DELAY", 10, INT8)
+        self.add_missing(t, "SYSID_THISMAV", sysid, INT16)
+        self.add_missing(t, "SYSID_MYGCS", 255, INT16)
+        self.add_missing(t, "FRAME_CLASS", 1, INT8)
+        self.add_missing(t, "FRAME_TYPE", 1, INT8)
         for axis, val in zip("XYZ", (0.001, -0.002, 0.0015)):
-            t.add(f"INS_GYROFFS_{axis}", val)
-            t.add(f"INS_ACCOFFS_{axis}", val * 10)
+            self.add_missing(t, f"INS_GYROFFS_{axis}", val)
+            self.add_missing(t, f"INS_ACCOFFS_{axis}", val * 10)
         for axis, val in zip("XYZ", (12, -35, 40)):
-            t.add(f"COMPASS_OFS_{axis}", val)
+            self.add_missing(t, f"COMPASS_OFS_{axis}", val)
         for port in range(3):
             for g in self.GROUPS:
-                t.add(f"SR{port}_{g}", self.GROUP_DEFAULTS[g], INT16,
+                self.add_missing(t, f"SR{port}_{g}", self.GROUP_DEFAULTS[g], INT16,
                       (lambda _, p=port: v.update_stream_rates()) if port == 0 else None)
 
     def group_rates(self, t: ParamTable) -> dict[int, float]:

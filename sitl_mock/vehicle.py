@@ -41,7 +41,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from .attacks import DisturbanceSchedule
 from .codec import Decoder, Encoder
 from .commands import Commands
-from .dynamics import GRAVITY, HOLD, Noise, Params, Setpoint, State, Vec3, make_plant, position_control
+from .controller import available_controllers
+from .dynamics import GRAVITY, HOLD, VEHICLES, Noise, Params, Setpoint, State, Vec3, make_plant
 from .faces import FACES, ArduPilotFace, Face, Px4Face
 from .params import ParamTable
 from .ramp import Ramp
@@ -56,7 +57,7 @@ class VehicleConfig:
     autopilot: str = "px4"
     sysid: int = 1
     compid: int = 1
-    plant: str = "rigid-body"
+    plant: Optional[str] = None  # see VEHICLES; None: the face's stock vehicle (default_plant)
     params: Params = field(default_factory=Params)
     disturbances: DisturbanceSchedule = field(default_factory=DisturbanceSchedule)
     sigma_p: float = 0.0
@@ -85,6 +86,21 @@ class VehicleConfig:
                 raise ValueError(f"{name} must be 1..255, got {v}")
         if not self.speed > 0:
             raise ValueError("speed must be positive")
+        if self.plant is None:
+            self.plant = default_plant(self.autopilot)
+        if self.plant not in VEHICLES:
+            raise ValueError(f"plant must be one of {', '.join(VEHICLES)}, got {self.plant!r}")
+
+
+# The stock vehicle of each face: its autopilot's own controller (sitl_mock.px4,
+# sitl_mock.arducopter) on that controller's airframe.
+STOCK_PLANTS = {"px4": "px4", "ardupilot": "arducopter"}
+
+
+def default_plant(autopilot: str) -> str:
+    """The plant a face flies by default: its stock controller, else the paper's."""
+    stock = STOCK_PLANTS.get(autopilot)
+    return stock if stock in available_controllers() else "paper"
 
 
 class _Stream:
@@ -140,6 +156,10 @@ class Vehicle(Commands, Telemetry):
             raise ValueError(f"initial position z={p0[2]} is below the ground (z={ground}); NED z is down")
         self.ground_z = ground
         self.plant = make_plant(config.plant, prm, position=p0, yaw=config.initial_yaw)
+        self.model_params = self.plant.params  # the body's (a stock plant has its own airframe)
+        # the flight controller whose parameters the face serves (None: the paper's gains)
+        ctl = getattr(self.plant, "controller", None)
+        self.controller = ctl if ctl is not None and ctl.PARAMS else None
         self.disturbances = config.disturbances
         self._dd: Vec3 = (0.0, 0.0, 0.0)
         if not airborne and abs(p0[2] - ground) > 1e-6:
@@ -270,7 +290,7 @@ class Vehicle(Commands, Telemetry):
         if self.on_ground:
             if self.armed:
                 p = self.plant.state.position
-                a = position_control(sp, (p[0], p[1], self.ground_z), (0.0, 0.0, 0.0), self.model_params)
+                a = self.plant.demand_at_rest(sp, (p[0], p[1], self.ground_z), dt)
                 if a[2] < -0.2:
                     self._lift_off()
         if not self.on_ground:

@@ -174,7 +174,7 @@ def test_hybrid_log_records_original_tampered_and_delta():
 
 
 def _vehicle_with_key():
-    return Vehicle(VehicleConfig(autopilot="px4", airborne=True, signing_key=KEY))
+    return Vehicle(VehicleConfig(autopilot="px4", plant="paper", airborne=True, signing_key=KEY))
 
 
 def test_signed_setpoint_tampered_without_key_is_rejected_by_a_signing_vehicle():

@@ -63,10 +63,12 @@ class Ground:
 
 
 def px4(**kw):
+    kw.setdefault("plant", "paper")  # these tests check the paper's vehicle behind the face
     return Vehicle(VehicleConfig(autopilot="px4", **kw))
 
 
 def ardu(**kw):
+    kw.setdefault("plant", "paper")
     return Vehicle(VehicleConfig(autopilot="ardupilot", **kw))
 
 
