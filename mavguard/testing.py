@@ -390,6 +390,8 @@ def start_stack(*, scenario: Optional[str] = "paper-bias", autopilot: str = "px4
             vkw.setdefault("initial_position", st.lead_in.start_position)
         if signing_key is not None:
             vkw.setdefault("signing_key", signing_key)
+        if "scenario" not in vkw:
+            vkw.setdefault("plant", "paper")  # the paper's vehicle (a scenario names its own plant)
         if downstream_url is None:
             st.vehicle = start_vehicle(autopilot, speed=speed, realtime=realtime, **vkw)
         else:

@@ -251,10 +251,12 @@ def vehicle_argv(autopilot: str = "px4", *, speed: float = 1.0, link: str = "udp
                  airborne: bool = False, initial_position: Optional[Sequence[float]] = None,
                  scenario: Optional[str] = None, seed: Optional[int] = 0, duration: float = DEFAULT_DURATION,
                  signing_key: Optional[str] = None, setpoint_log: Optional[Union[str, Path]] = None,
-                 params: Optional[dict] = None, mode: Optional[str] = None,
+                 params: Optional[dict] = None, mode: Optional[str] = None, plant: Optional[str] = None,
                  extra_args: Sequence[str] = ()) -> list[str]:
     argv = [sys.executable, "-m", "sitl_mock", "vehicle", "--link", link, "--autopilot", autopilot,
             "--speed", repr(float(speed)), "--duration", repr(float(duration))]
+    if plant is not None:
+        argv += ["--plant", plant]
     if seed is not None:
         argv += ["--seed", str(int(seed))]
     if airborne:
@@ -280,7 +282,8 @@ def start_vehicle(autopilot: str = "px4", *, ready_timeout: float = 20.0, realti
 
     Keyword arguments: speed, link, airborne, initial_position (NED), scenario, seed,
     duration (vehicle seconds), signing_key (hex), setpoint_log (path), params
-    ({NAME: value}), mode, extra_args (more CLI flags).
+    ({NAME: value}), mode, plant ("paper", "px4", "arducopter", ...; default: the
+    scenario's, else the face's stock vehicle), extra_args (more CLI flags).
     """
     return VehicleProcess(vehicle_argv(autopilot, **kwargs), ready_timeout, realtime)
 

@@ -48,7 +48,7 @@ def lpn_window(client, seconds_vehicle, wall_timeout):
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_local_position_ned_at_50hz_within_5_percent(sitl_vehicle, autopilot):
-    veh = sitl_vehicle(autopilot, speed=SPEED)
+    veh = sitl_vehicle(autopilot, speed=SPEED, plant="paper")
     c = MavClient(veh.client_url)
     assert c.recv("HEARTBEAT", timeout=5) is not None
     if autopilot == "px4":
@@ -75,7 +75,7 @@ def test_bias_attack_drives_the_vehicle_to_pd_plus_delta_inf_and_log_matches(sit
     attack = make_attack({**sc.attack.describe(), "onset": onset})
     p_d = (0.0, 0.0, -5.0)
     veh_log, atk_log = tmp_path / "vehicle.jsonl", tmp_path / "attacker.jsonl"
-    veh = sitl_vehicle("px4", speed=SPEED, airborne=True, initial_position=p_d, setpoint_log=veh_log)
+    veh = sitl_vehicle("px4", speed=SPEED, airborne=True, initial_position=p_d, setpoint_log=veh_log, plant="paper")
     atk = sitl_attacker(veh.client_url, scenario="paper-bias", attack={"onset": onset}, log=atk_log,
                         speed_hint=SPEED)
     assert atk.ready["attack"]["kind"] == "bias"
@@ -252,7 +252,7 @@ def blast(sock, addr, datagrams, barrier_every=200, what=""):
 
 def test_100k_random_and_mutated_datagrams_to_vehicle_and_attacker(sitl_vehicle, sitl_attacker):
     n = 100_000
-    veh = sitl_vehicle("px4", speed=1.0, airborne=True, initial_position=(0, 0, -5))
+    veh = sitl_vehicle("px4", speed=1.0, airborne=True, initial_position=(0, 0, -5), plant="paper")
     atk = sitl_attacker(veh.client_url)
     target = (3.0, 2.0, -6.0)
     flight = Flight(atk.client_url, target)
@@ -303,7 +303,7 @@ def test_100k_random_and_mutated_datagrams_to_vehicle_and_attacker(sitl_vehicle,
 
 def test_signing_defeats_the_attacker(sitl_vehicle, sitl_attacker, tmp_path):
     p_d = (0.0, 0.0, -5.0)
-    veh = sitl_vehicle("px4", speed=SPEED, airborne=True, initial_position=p_d, signing_key=KEY_HEX)
+    veh = sitl_vehicle("px4", speed=SPEED, airborne=True, initial_position=p_d, signing_key=KEY_HEX, plant="paper")
     atk = sitl_attacker(veh.client_url, attack={"kind": "step", "magnitude": [2.0, 0.0, 0.0], "onset": 0.0},
                         log=tmp_path / "a.jsonl", speed_hint=SPEED)
     c = MavClient(atk.client_url, signing_key=bytes.fromhex(KEY_HEX))
@@ -334,7 +334,7 @@ def test_udpout_links_vehicle_sends_to_attacker_which_sends_to_the_client(sitl_v
     try:
         atk = sitl_attacker("udpin:127.0.0.1:0", upstream=f"udpout:127.0.0.1:{cport}")
         dport = int(atk.ready["downstream"].rsplit(":", 1)[1])
-        veh = sitl_vehicle("ardupilot", speed=SPEED, link=f"udpout:127.0.0.1:{dport}")
+        veh = sitl_vehicle("ardupilot", speed=SPEED, link=f"udpout:127.0.0.1:{dport}", plant="paper")
         assert veh.link == f"udpout:127.0.0.1:{dport}"
         hb = client.wait_heartbeat(timeout=10)
         assert hb is not None and hb.autopilot == M.MAV_AUTOPILOT_ARDUPILOTMEGA

@@ -95,7 +95,7 @@ async def mavsdk_square(url: str, speed: float) -> dict:
 @pytest.mark.parametrize("speed", [1.0, 5.0])
 def test_mavsdk_flies_a_square_in_offboard(sitl_vehicle, speed):
     need("mavsdk", "pip install 'mavsdk>=4.1' (or pip install -e '.[test]')")
-    veh = sitl_vehicle("px4", speed=speed)
+    veh = sitl_vehicle("px4", speed=speed, plant="paper")
     t0 = time.monotonic()
     result = asyncio.run(mavsdk_square(veh.mavsdk_url, speed))
     wall = time.monotonic() - t0
@@ -163,7 +163,7 @@ def pymavlink_guided_flight(conn, speed: float, wall_limit: float) -> dict:
 def test_pymavlink_script_flies_guided_on_the_ardupilot_face(sitl_vehicle, speed):
     from pymavlink import mavutil
 
-    veh = sitl_vehicle("ardupilot", speed=speed)
+    veh = sitl_vehicle("ardupilot", speed=speed, plant="paper")
     conn = mavutil.mavlink_connection(veh.client_url, source_system=255, source_component=190)
     conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
     t0 = time.monotonic()
@@ -194,7 +194,7 @@ def test_mavproxy_forwards_without_breaking_the_vehicle(sitl_vehicle, tmp_path):
         pytest.fail(f"MAVProxy is not installed; {MAVPROXY_RECIPE}", pytrace=False)
     need("serial", MAVPROXY_RECIPE)
     speed = 5.0
-    veh = sitl_vehicle("ardupilot", speed=speed)
+    veh = sitl_vehicle("ardupilot", speed=speed, plant="paper")
     # the client listens on a free port; MAVProxy sends to it
     client = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
     cport = client.port.getsockname()[1]
