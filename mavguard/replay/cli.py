@@ -70,7 +70,7 @@ def run_cli(args) -> int:
     # what only a replay runs (its configuration's dataclasses, the report): imported here,
     # so that the other commands, which all build this parser, do not compile it
     from ..config import ConfigError, GuardConfig
-    from .report import print_report, vehicle_tables
+    from .report import contents, print_report, vehicle_tables
 
     path = args.file
     try:
@@ -107,7 +107,8 @@ def run_cli(args) -> int:
                  progress=prog)
     prog.done()
     tables = vehicle_tables(rep)
-    print_report(rep, tables, sys.stdout, note)
+    held = contents(rep)
+    print_report(rep, tables, sys.stdout, note, held)
     if truth is not None:
         _truth_summary(rep, truth)
     print(f"\nreplayed in {rep.wall_s:.2f} s wall"
@@ -124,7 +125,7 @@ def run_cli(args) -> int:
             files += write_plots(vr.track, args.plots, truth, det.thresholds, Path(path).name)
         print(f"wrote {len(files)} figures to {args.plots}" if files else "no figures: nothing was analysed")
     if args.json:
-        write_json(args.json, _doc(rep, tables, truth, note))
+        write_json(args.json, _doc(rep, tables, truth, note, held))
     if rep.info.error is not None:
         print(f"mavguard: error: {path}: stopped at byte offset {rep.info.error_offset}: {rep.info.error}",
               file=sys.stderr)
@@ -155,13 +156,18 @@ def _truth_summary(rep, truth) -> None:
               f"p90 {np.percentile(err, 90):.3f} m/s^2 (attacker's log {truth.source})")
 
 
-def _doc(rep, tables, truth, note) -> dict:
+def _doc(rep, tables, truth, note, held=None) -> dict:
     info = rep.info
     return {
         "file": info.path, "format": info.format, "records": info.records, "error": info.error,
         "error_offset": info.error_offset, "frames": {"v1": info.frames_v1, "v2": info.frames_v2,
                                                        "signed": info.signed, "garbage": info.garbage,
                                                        "rewritten": info.rewritten},
+        "skipped": {"corrupt": info.corrupt, "truncated": info.truncated, "garbage_runs": info.garbage,
+                    "other_dialect": {str(k): v for k, v in info.other_dialect.items()},
+                    "bytes": info.skipped_bytes},
+        "unknown_ids": {str(k): v for k, v in info.unknown_ids.items()},
+        "contents": held,
         "mode": rep.mode, "note": note, "wall_s": rep.wall_s,
         "vehicles": {str(s): {"autopilot": vr.autopilot, "counters": vr.counters, "pauses": vr.pauses,
                               "reference_problems": vr.ref_problems, "engine_us": vr.engine_us,

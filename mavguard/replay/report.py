@@ -8,6 +8,7 @@ from typing import Optional
 import numpy as np
 
 from .analysis import metrics, onsets, transitions
+from .inventory import inventory, inventory_lines, msg_name
 from .run import Replay
 
 
@@ -31,6 +32,9 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
                  f"({', '.join(ver) or 'no'} frames"
                  + (f", {info.signed} signed" if info.signed else "")
                  + (f", {info.garbage} non-frame byte runs" if info.garbage else "") + ").")
+    skipped = reading_sentence(info)
+    if skipped:
+        parts.append(skipped)
     if info.error is not None:
         parts.append(f"The file breaks at byte offset {info.error_offset} ({info.error}); "
                      f"everything before it was analysed.")
@@ -80,6 +84,41 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
     return " ".join(parts)
 
 
+def _ids(counts: dict) -> str:
+    return ", ".join(f"{msg_name(k) if k < 1 << 16 else k} (id {k}) x{v}" for k, v in
+                     sorted(counts.items(), key=lambda kv: -kv[1])[:6]) + (" ..." if len(counts) > 6 else "")
+
+
+def reading_sentence(info) -> str:
+    """What reading skipped or could not verify, by kind (docs/replay.md, Real logs); "" if nothing."""
+    parts = []
+    if info.other_dialect:
+        n = sum(info.other_dialect.values())
+        parts.append(f"{n} frame{'s' if n > 1 else ''} of another dialect (a CRC_EXTRA not this dialect's: "
+                     f"{_ids(info.other_dialect)})")
+    if info.corrupt:
+        parts.append(f"{info.corrupt} corrupt record{'s' if info.corrupt > 1 else ''}")
+    if info.truncated:
+        parts.append(f"{info.truncated} truncated record{'s' if info.truncated > 1 else ''}")
+    if info.format == "tlog" and info.garbage:
+        parts.append(f"{info.garbage} run{'s' if info.garbage > 1 else ''} of bytes that are no record")
+    out = ""
+    if parts:
+        out = f"Reading skipped {'; '.join(parts)}: {info.skipped_bytes} bytes, and went on after each."
+    if info.unknown_ids:
+        n = sum(info.unknown_ids.values())
+        out += (" " if out else "") + (f"{n} frame{'s' if n > 1 else ''} of ids this dialect does not know "
+                                       f"were kept unverified: {_ids(info.unknown_ids)}.")
+    return out
+
+
+def contents(rep: Replay) -> Optional[dict]:
+    """What the log holds (``inventory``), the guard's reboot counts with it."""
+    if rep.info.contents is None:
+        return None
+    return inventory(rep.info.contents(), {s: vr.counters["reboots"] for s, vr in rep.vehicles.items()})
+
+
 def vehicle_tables(rep: Replay) -> dict:
     """Per vehicle: transitions, metrics for the whole flight and from each onset."""
     out = {}
@@ -103,8 +142,12 @@ def _f(x) -> str:
     return "       -" if x is None else f"{x:8.4f}"
 
 
-def print_report(rep: Replay, tables: dict, out, reference_note: str = "") -> None:
+def print_report(rep: Replay, tables: dict, out, reference_note: str = "", held: Optional[dict] = None) -> None:
     print(paragraph(rep, reference_note), file=out)
+    if held is not None:
+        print("", file=out)
+        for line in inventory_lines(held):
+            print(line, file=out)
     for sysid, tb in tables.items():
         print(f"\nvehicle {sysid}: flag timeline (vehicle clock)", file=out)
         if not tb["transitions"]:

@@ -40,23 +40,15 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from ..protocol.batch import PAD, FrameArray
+from ..protocol.batch import FrameArray
 from ..protocol.errors import ProtocolError
 from ..protocol.frames import Frame, parse_frame, split
-from ..protocol.messages import DECODERS, SetPositionTargetLocalNed, decode
+from ..protocol.messages import DECODERS, Heartbeat, SetPositionTargetLocalNed, decode
 from ..proxy.clock import seconds
 from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram
 from ..proxy.guard import VEHICLE_INTEREST
-from ..recording.tlog import (
-    _MAX_RECORD,
-    TLOG_TIME_MAX_US,
-    TlogGap,
-    check_record,
-    gap_kind,
-    near,
-    resync_candidate,
-    skipped_record,
-)
+from .inventory import Contents, ContentsBuilder
+from .tlog_index import FileChanged, read_index
 
 __all__ = ["ReplayError", "SourceInfo", "batched", "detect_format", "events", "mcap_metadata", "GUARD_IDENTITY"]
 
@@ -97,6 +89,9 @@ class SourceInfo:
     error: Optional[str] = None  # where the file broke, if it did
     error_offset: Optional[int] = None
     metadata: dict = field(default_factory=dict)
+    #: () -> inventory.Contents, the frames kept (what the log holds, for the report); built
+    #: only when asked
+    contents: Optional[Callable] = field(default=None, compare=False, repr=False)
 
 
 def detect_format(path: str) -> str:
@@ -142,129 +137,17 @@ def _stamp(info: SourceInfo, wall: float) -> None:
 
 # -- tlog -----------------------------------------------------------------------------
 
-def _chain(buf, p: int, n: int) -> tuple[list, int]:
-    """The records from ``p`` on, as far as their lengths chain (their frames are checked
-    after): their starts, and where the chain stopped (``n`` at the file's end)."""
-    starts = []
-    app = starts.append
-    lim = n - 11  # a record's length needs its first 11 bytes
-    while p <= lim:
-        m = buf[p + 8]
-        if m == 0xFD:
-            q = p + (33 if buf[p + 10] & 1 else 20) + buf[p + 9]  # signed: 13 more bytes
-        elif m == 0xFE:
-            q = p + 16 + buf[p + 9]
-        else:
-            break
-        if q > n:
-            break
-        app(p)
-        p = q
-    return starts, p
-
-
-def _timestamps(B: np.ndarray, S: np.ndarray) -> np.ndarray:
-    ts = np.zeros(S.size, np.uint64)
-    for k in range(8):
-        ts = ts << np.uint64(8) | B[S + k].astype(np.uint64)
-    return ts
-
-
-def _segment(buf, n: int, p: int, last_t, gaps: list):
-    """One stretch of records from ``p``, checked at once: (the frames, their timestamps,
-    which to keep, where a scan must start or None, the last good timestamp).  A run of
-    bad records that ``TlogReader(resync=True)`` skips whole (``_skip_run``: each a
-    plausible record within the resync window of the good record after it) is skipped
-    here too; the first bad record that is not in such a run ends the stretch."""
-    starts, stop = _chain(buf, p, n)
-    S = np.array(starts, dtype=np.int64)
-    fr = FrameArray(buf, S + 8)
-    ts = _timestamps(fr.B, S)
-    good = (ts <= np.uint64(TLOG_TIME_MAX_US)) & fr.valid(np.arange(S.size))
-    keep = good.copy()
-    bad = np.flatnonzero(~good).tolist()
-    R = S.size
-    i = 0
-    while i < len(bad):
-        a = b = bad[i]
-        while i + 1 < len(bad) and bad[i + 1] == b + 1:
-            i += 1
-            b += 1
-        i += 1
-        g = b + 1
-        if g < R:
-            ref = int(ts[g])
-        elif stop == n:
-            ref = int(ts[a - 1]) if a else last_t
-        else:
-            R = a  # the run reaches the chain's break: scan from its first record
-            break
-        run = [int(t) for t in ts[a:g].tolist()]
-        if not all(t <= TLOG_TIME_MAX_US and near(t, ref) for t in run):
-            R = a
-            break
-        for k in range(a, g):
-            o = int(S[k])
-            _, _, reason = check_record(buf, o, n - o, TLOG_TIME_MAX_US)
-            gaps.append(skipped_record(buf, o, o + 8 + int(fr.length[k]), o, reason))
-    kept = np.flatnonzero(keep[:R])
-    if kept.size:
-        last_t = int(ts[kept[-1]])
-    scan_at = int(S[R]) if R < S.size else (stop if stop < n else None)
-    return fr, ts, kept, scan_at, last_t
-
-
-def _scan(buf, n: int, p: int, last_t) -> int:
-    """From a bad record at ``p``: the next ``resync_candidate``, byte by byte from the next
-    start marker on (``TlogReader``'s scan, on the whole file in memory), or -1."""
-    q = p + 1
-    while q + 16 <= n:
-        a = buf.find(b"\xfd", q + 8, n)
-        b = buf.find(b"\xfe", q + 8, n)
-        if a < 0 and b < 0:
-            return -1
-        q = (b if a < 0 or (0 <= b < a) else a) - 8
-        if resync_candidate(buf, q, min(n - q, _MAX_RECORD), last_t, TLOG_TIME_MAX_US):
-            return q
-        q += 1
-    return -1
-
-
 def _tlog_index(info: SourceInfo) -> tuple[FrameArray, np.ndarray]:
-    """The file's good records, their frames and timestamps, read the way
-    ``TlogReader(resync=True)`` reads them: what it skips is counted in ``info``; where no
-    record follows to the end, ``info.error``."""
-    n = info.size
-    buf = bytearray(n + PAD)
-    with open(info.path, "rb") as f:
-        got = f.readinto(memoryview(buf)[:n])
-    if got != n:
-        raise ReplayError(f"{info.path}: the file changed while it was read")
-    gaps: list = []
-    parts = []
-    p, last_t = 0, None
-    while True:
-        fr, ts, kept, scan_at, last_t = _segment(buf, n, p, last_t, gaps)
-        parts.append((fr, ts, kept))
-        if scan_at is None:
-            break
-        t, _, reason = check_record(buf, scan_at, n - scan_at, TLOG_TIME_MAX_US)
-        if t is not None:  # the reader would read on: the index missed a rule
-            raise AssertionError(f"tlog record at {scan_at}: the reader reads it, the index did not")
-        q = _scan(buf, n, scan_at, last_t)
-        if q < 0:
-            if not reason.startswith("truncated"):
-                reason = f"{reason}; no valid record after it (scanned {n - scan_at} bytes)"
-            info.error, info.error_offset = reason, scan_at
-            break
-        head = bytes(buf[scan_at:min(scan_at + 11, n)])
-        gaps.append(TlogGap(scan_at, q - scan_at, reason, gap_kind(head, q - scan_at)))
-        p = q
+    """The file's good records and their timestamps (``tlog_index``); what was skipped is
+    counted in ``info``, where the reading stopped is ``info.error``."""
+    try:
+        fr, ts, gaps, error = read_index(info.path, info.size)
+    except FileChanged:
+        raise ReplayError(f"{info.path}: the file changed while it was read") from None
+    if error is not None:
+        info.error, info.error_offset = error
     _count_gaps(info, gaps)
-    if len(parts) == 1 and parts[0][2].size == len(parts[0][0]):
-        return parts[0][0], parts[0][1]  # a clean file: the one pass's arrays
-    S = np.concatenate([f.off[k] for f, _, k in parts]) - 8
-    return FrameArray(buf, S + 8), np.concatenate([t[k] for _, t, k in parts])
+    return fr, ts
 
 
 def _count_gaps(info: SourceInfo, gaps: list) -> None:
@@ -310,6 +193,7 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
     if unknown.size:
         ids, cnt = np.unique(unknown, return_counts=True)
         info.unknown_ids = dict(zip(ids.tolist(), cnt.tolist()))
+    info.contents = lambda: _contents(fr, wall, keep)
     guard_sp = sp & (link == 3) & (fr.sysid == GUARD_IDENTITY[0]) & (fr.compid == GUARD_IDENTITY[1])
     wanted = np.isin(fr.msgid, np.array(sorted(VEHICLE_INTEREST))) & ~sp
     take = np.flatnonzero((wanted | sp) & keep)
@@ -348,12 +232,21 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
         progress(info.size)
 
 
+def _contents(fr: FrameArray, wall: np.ndarray, keep: np.ndarray) -> Contents:
+    """The kept frames as ``inventory.Contents`` rows (a rewritten setpoint once, as the GCS sent it)."""
+    k = np.flatnonzero(keep)
+    mid = fr.msgid[k]
+    hb = np.flatnonzero(mid == Heartbeat.MSG_ID)
+    return Contents(wall[k], mid, fr.sysid[k], fr.compid[k], fr.signed[k], hb, fr.decode(k[hb], Heartbeat))
+
+
 # -- MCAP ------------------------------------------------------------------------------
 
-def _items(info: SourceInfo, raw: bytes) -> list:
+def _items(info: SourceInfo, raw: bytes, wall: float, found: ContentsBuilder) -> list:
     items = split(raw)
     for it in items:
         if type(it) is Frame:
+            found.add(wall, it)
             if it.version == 1:
                 info.frames_v1 += 1
             else:
@@ -376,6 +269,8 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
     from ..recording.mcap_io import iter_mcap_messages
 
     info.metadata = mcap_metadata(info.path)
+    found = ContentsBuilder()
+    info.contents = found.build
     pending: dict[int, list] = {}  # MCAP sequence of a GCS setpoint -> [wall, t_ns, items, new]
     order: list[int] = []
     n = 0
@@ -405,7 +300,7 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                     e[3] = raw
                 continue
             if topic == "/mavlink/gcs_to_vehicle":
-                items = _items(info, raw)
+                items = _items(info, raw, wall, found)
                 if _msgid(raw) == SETPOINT:
                     # hold it for its forwarded form (which follows it in log time)
                     yield from flush(upto=8)
@@ -425,7 +320,7 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                 continue
             if topic == "/mavlink/vehicle_to_gcs":
                 yield from flush()
-                yield VehicleDatagram(wall, msg.log_time, _items(info, raw))
+                yield VehicleDatagram(wall, msg.log_time, _items(info, raw, wall, found))
     except McapReadError as exc:
         info.error = exc.reason
         info.error_offset = exc.offset
