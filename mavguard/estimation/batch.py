@@ -23,6 +23,7 @@ from .calllog import RESTART, CallLog, in_force_or, take
 from .model import Reference, control, position_error
 from .outputs import RunResult
 from .system import OUT
+from .validity import shrink
 
 
 class RefTable:
@@ -169,26 +170,39 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     Xs = engine.sys.advance(engine.X, key * 1e-6, Wp, W, log.att[k0:k0 + m] if has_att else None)
     Y = engine.sys.outputs(Xs, W)
     Fh = Y[:, OUT["F_hat"]]
+    Fev, val = Fh, None
+    if engine.err is not None:
+        Fev, val = _validity(engine, key * 1e-6, Xs, U0, Y, Fh)
     # the envelope: the run ends before the first sample whose command (at the start or
     # the end of its step) the vehicle would clip; step() then feeds the estimators the
     # clipped command (Engine._expected)
     stop = m
     env = cfg.envelope
     if env is not None:
-        Fprev = np.vstack([engine.F_hat[None, :], Fh[:-1]])  # both ends use F_hat of the step before
+        Fprev = np.vstack([engine.F_ev[None, :], Fev[:-1]])  # both ends use F_hat (as evidence) of the step before
         bad = env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
         if bad.any():
             stop = int(np.argmax(bad))
     if stop == 0:
         return k0, e0, True
     m = stop
-    Xm, Xs, Y, Fh = Xm[:m], Xs[:m], Y[:m], Fh[:m]
+    Xm, Xs, Y, Fh, Fev = Xm[:m], Xs[:m], Y[:m], Fh[:m], Fev[:m]
     Tr = log.t[k0:k0 + m]
     dts = np.diff(np.concatenate([[t_prev], Tr])).tolist()  # the measured steps, as step() takes them
     EP = position_error(Xm, tuple(a[:m] for a in rt))
-    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP)
-    res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo],
-                 sig)
+    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
+    up, lo = Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo]
+    if val is not None:
+        D, M6 = val
+        up, lo = up + D[:m], lo - D[:m]
+        n_taps = engine._hist.shape[0]
+        hist = np.concatenate([engine._hist[::-1], M6[:m]])  # oldest first
+        engine._hist = np.ascontiguousarray(hist[-n_taps:][::-1])
+        engine._delta, engine._mu = D[m - 1].copy(), M6[m - 1, :3].copy()
+        engine.F_ev = Fev[m - 1]
+    else:
+        engine.F_ev = Fh[m - 1]
+    res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, up, lo, sig)
     q = m - 1
     engine.X = Xs[q].copy()
     engine.t, engine.F_hat = float(Tr[q]), Fh[q]
@@ -201,3 +215,22 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     engine._events = [(te, tab.ref(i)) for te, i in pend]
     engine.last = res.output(k0 + q)
     return k0 + m, e_next, stop < len(ends)
+
+
+def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
+    """The model-error allowance over a run (validity.py; Engine.step's block on rows):
+    mu (13.1) at each sample, the bounds' widening Delta (13.2), the interval excess less
+    Delta (in Y, in place), and F_hat less nu (13.3).  Returns (F_ev, (Delta, mu and its
+    rate bound as rows of 6))."""
+    mu = engine.allowance(Xs, U0)
+    M6 = np.concatenate([mu, engine.rate_allowance(Xs)], axis=1)
+    D = engine.widening.run(engine._delta, dt, np.vstack([engine._mu[None, :], mu[:-1]]), mu)
+    ex = OUT["excess"]
+    Y[:, ex] -= np.concatenate([D, D], axis=1)
+    # nu_j = sum_l sum_i |h_l,i,j| mu_k-l,i   (13.3): the last taps' history, then the run
+    H = engine._H
+    n_taps = H.shape[0]
+    full = np.concatenate([engine._hist[::-1][1:], M6])  # the n_taps - 1 samples before, oldest first
+    win = np.lib.stride_tricks.sliding_window_view(full, n_taps, axis=0)  # (m, 6, n_taps), oldest first
+    nu = np.einsum("mil,lij->mj", win[:, :, ::-1], H, optimize=True)
+    return shrink(Fh, nu), (D, M6)

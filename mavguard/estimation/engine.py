@@ -55,7 +55,7 @@ from .batch import run_log
 from .calllog import FORWARDED, CallLog, in_force_or, take  # noqa: F401 - FORWARDED: the run() item tag, re-exported
 from .compensation import Compensator
 from .detector import Detector, DetectorConfig
-from .equations import engage_force, interval_residual, kf_predicted
+from .equations import engage_force, interval_residual, kf_predicted, lag_output
 from .interval import IntervalObserver
 from .lagaware import AxisModel, LagAwareDesign
 from .model import ControlTerms, Envelope, Reference, VehicleModel, control, position_error
@@ -63,6 +63,7 @@ from .outputs import Output, RunResult  # noqa: F401 - re-exported: Engine's res
 from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
+from .validity import ModelError, Widening, allowance, shrink
 
 COMPENSATION = ("none", "estimate", "ismsc")
 DELIVERY = ("accel", "offset")
@@ -98,6 +99,9 @@ class EngineConfig:
     # |F_hat| beyond this (per axis, m/s^2) engages compensation before r confirms;
     # None: 3x what a bounded AUD along B plus the acceleration allowance explains.
     engage_threshold: Optional[np.ndarray] = None
+    # the model's own error on a transient (validity.py, docs/theory.md section 13);
+    # the default, all zero, is the paper's exact model
+    model_error: ModelError = field(default_factory=ModelError)
 
     def __post_init__(self):
         if self.compensation not in COMPENSATION:
@@ -152,6 +156,13 @@ class Engine:
         self._aud_gainT = (np.ascontiguousarray((m.kv[:, None] * self.uio.M[:3, :]).T)
                            if config.aud_compensation else None)
         self.sys.output_map(self._aud_gainT, self._engages)
+        # the allowance for the model's own error (validity.py): the interval bounds'
+        # widening Delta and the bound nu on F_hat's spurious part
+        self.err = config.model_error if config.model_error.active else None
+        if self.err is not None:
+            self.widening = Widening(self.interval.Psi)
+            self._H = spurious_taps(config)  # |h| (13.3), taps x input axis x output axis
+            self._HT = np.ascontiguousarray(self._H.reshape(-1, 3))  # rows: tap-major, then the 6 inputs
         self.t: Optional[float] = None
         self.F_hat = np.zeros(3)
         self.last: Optional[Output] = None
@@ -163,6 +174,13 @@ class Engine:
         self._terms_prev = None  # and its terms of Eq. 5
         self.fwd: Optional[Reference] = None  # the setpoint in force at the vehicle (forwarded())
         self._events: list = []  # (vehicle time, setpoint) sent since the last sample
+        self._reset_validity()
+
+    def _reset_validity(self) -> None:
+        self._delta = np.zeros(6)  # the interval bounds' widening (13.2)
+        self._hist = None  # mu at the last samples, newest first, for the bound nu on F_hat's spurious part (13.3)
+        self._mu = None  # the allowance (13.1) at the last sample
+        self.F_ev = np.zeros(3)  # F_hat less what the model's error explains: the evidence
 
     @property
     def compensating(self) -> bool:
@@ -203,7 +221,7 @@ class Engine:
         env = self.cfg.envelope
         if env is None:
             return u
-        e = env.excess(u + self.F_hat)
+        e = env.excess(u + self.F_ev)
         return u if e is None else u - e
 
     def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
@@ -234,6 +252,7 @@ class Engine:
     def restart(self) -> None:
         self.t = None
         self.F_hat = np.zeros(3)
+        self._reset_validity()
         self.comp.reset()
         self.detector.reset()
         self.restarts += 1
@@ -271,27 +290,64 @@ class Engine:
         self.t = t
         Y = self.sys.outputs(X, w)
         self.F_hat = F_hat = Y[_F]
+        up, lo = X[self.sys.s_up], X[self.sys.s_lo]
+        if self.err is None:
+            self.F_ev = F_hat
+        else:
+            # the model's own error bound (13.1) widens the bounds (13.2) and discounts F_hat (13.3)
+            mu = self.allowance(X, u_0)
+            if dt > 0:
+                self._delta = self.widening.step(self._delta, dt, self._mu, mu)
+                self._hist[1:] = self._hist[:-1]
+            else:
+                self._hist = np.zeros((self._H.shape[0], 6))
+            self._hist[0, :3] = mu
+            self._hist[0, 3:] = self.rate_allowance(X)
+            self._mu = mu
+            d = self._delta
+            Y[_EX] -= np.concatenate((d, d))
+            up, lo = up + d, lo - d
+            # nu_j = sum_l sum_i |h_l,i,j| mu_k-l,i   (13.3)
+            self.F_ev = shrink(F_hat, self._hist.reshape(-1) @ self._HT)
         self._w, self._x, self._ref_prev, self._terms_prev = w, x, ref, rt
         e_p = position_error(x, rt)
-        flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p)
-        out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r,
-                     X[self.sys.s_up], X[self.sys.s_lo], sigma, restarted)
+        flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p, self.F_ev)
+        out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r, up, lo, sigma, restarted)
         self.last = out
         return out
 
-    def conclude(self, dt: float, dts, x, X, Y, e_p) -> tuple:
+    def allowance(self, X, u_0):
+        """mu of (13.1) for one sample or rows: the GCS's command u_0, the same through the
+        lag (the stacked system's lag_ref states) and what the envelope clips of it."""
+        a0 = lag_output(X[..., self.sys.s_lr], u_0, self.sys.ClT, self.sys.DlT)
+        env = self.cfg.envelope
+        s0 = None if env is None else env.excess(u_0)
+        return allowance(self.err, u_0, a0, s0)
+
+    def rate_allowance(self, X):
+        """The bound on the error of the acceleration's rate: d_lag times the rate of the
+        GCS's command through the lag (its lag states' second component), on the lagged
+        axes, which ATTITUDE's body rates measure (13.3)."""
+        out = np.zeros(X.shape[:-1] + (3,))
+        lr = X[..., self.sys.s_lr]
+        for j, i in enumerate(self.sys.lagged):
+            out[..., i] = self.err.lag * np.abs(lr[..., 2 * j + 1])
+        return out
+
+    def conclude(self, dt: float, dts, x, X, Y, e_p, F_ev) -> tuple:
         """The detector and the compensation after the stacked system has advanced (X the
         states, Y its outputs, ``StackedSystem.outputs``): one sample (1-D arrays; ``dts``
         its step length) or rows (a run of steps of length ``dt``; ``dts`` the list of
         the measured step lengths).  Returns the flags, compensated, compensating,
-        x_tilde, r, u_c and sigma (one, or rows)."""
+        x_tilde, r, u_c and sigma (one, or rows).  ``F_ev``: F_hat less what the model's
+        error explains, the evidence the detector and the engagement read."""
         det, comp = self.detector, self.comp
         F_hat, x_tilde = Y[..., _F], Y[..., _XT]
         r = interval_residual(Y[..., _EX], self.n_bar)  # Property 4
         one = x.ndim == 1
         if one:
             r = float(r)
-        conds = det.conditions(dt, e_p, x_tilde, r, F_hat)
+        conds = det.conditions(dt, e_p, x_tilde, r, F_ev)
         if not self._engages:
             if one:
                 return det.decide(dt, *conds, False), det.compensated, False, x_tilde, r, comp.u_c, comp.sigma
@@ -305,7 +361,7 @@ class Engine:
         # plus the AUD correction u_aud (integrated into sigma with it, so the ISMSC does
         # not undo it)
         g, u_aud = Y[..., _G], (Y[..., _UA] if self._aud_gainT is not None else None)
-        big = engage_force(F_hat, self._engage_at)
+        big = engage_force(F_ev, self._engage_at)
         if one:
             flag, compd, on, start = self.decide(dt, *conds, big)
             F_pred = self.predicted(X, F_hat, dt) if on else None
@@ -344,3 +400,76 @@ class Engine:
         """``run`` on the array form of the calls (calllog.py), with array outputs: the
         batch path (batch.py)."""
         return run_log(self, log)
+
+
+_SPURIOUS: dict = {}
+
+
+def spurious_response(config: EngineConfig, seconds: float = 4.0, channel: str = "accel") -> np.ndarray:
+    """h of (13.3): F_hat's response to an error the model does not predict, sampled at
+    the nominal rate: h[k, i, j] is F_hat_j k samples after a unit error on axis i at one
+    sample.  The filter sees the error only at its samples: as ATTITUDE's tilt
+    (a = g tan(tilt)) and, integrated, in position and velocity (``channel`` "accel",
+    the error a first-order hold of its samples, a unit hat here), or as ATTITUDE's body
+    rates (``channel`` "rate": an error of the acceleration's rate, at one sample).  Any
+    error is a sum of such pulses, one per sample, so by linearity F_hat's spurious part
+    is the convolution of the pulses' sizes with h (13.3).
+
+    The chain is linear in its inputs, so the response does not depend on the command:
+    the experiment flies open loop (an acceleration-only setpoint of zero, u = 0) from
+    rest.
+    """
+    from dataclasses import replace
+    dt = 1.0 / config.rate
+    warm, n = int(round(1.0 / dt)), int(round(seconds / dt))
+    amp = 1e-3  # small enough that tan(tilt) = tilt to 1e-7
+    ref = Reference(acceleration=np.zeros(3))
+    g = 9.80665
+    out = np.zeros((n + 1, 3, 3))
+    for i in range(3):
+        eng = Engine(replace(config, compensation="none", model_error=ModelError(), envelope=None))
+        for k in range(warm + n + 1):
+            q = k - warm  # the pulse's sample
+            e = amp if q == 0 else 0.0
+            pos, vel = np.zeros(3), np.zeros(3)
+            att = [0.0] * 6
+            if channel == "rate":
+                # an error of the acceleration's rate: body rates (q = pitch', p = roll')
+                if i == 0:
+                    att[4] = -e / g
+                elif i == 1:
+                    att[3] = e / g
+            else:
+                # the hat from sample q - 1 to q + 1, integrated exactly
+                if q > 0:
+                    vel[i] = amp * dt
+                    pos[i] = amp * dt * (q * dt)
+                elif q == 0:
+                    vel[i] = 0.5 * amp * dt
+                    pos[i] = amp * dt * dt / 6.0
+                if i == 0:
+                    att[1] = -math.atan(e / g)
+                elif i == 1:
+                    att[0] = math.atan(e / g)
+            o = eng.step(k * dt, pos, vel, ref, tuple(att))
+            if q >= 0:
+                out[q, i] = o.F_hat / amp
+    return out
+
+
+def spurious_taps(config: EngineConfig, tail: float = 1e-3) -> np.ndarray:
+    """|h| of ``spurious_response`` for the acceleration error (input axes 0-2) and its
+    rate (input axes 3-5, the horizontal ones read from ATTITUDE), cut where what is left
+    of each response is below ``tail`` of its sum (13.3); cached per configuration."""
+    m = config.model
+    key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
+           tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values() for k, v in g.items())))
+    hit = _SPURIOUS.get(key)
+    if hit is None:
+        H = np.abs(np.concatenate([spurious_response(config), spurious_response(config, channel="rate")], axis=1))
+        total = H.sum(axis=0)
+        left = total[None] - np.cumsum(H, axis=0)  # what is left after each tap
+        ok = np.all(left <= tail * np.maximum(total, 1e-12)[None], axis=(1, 2))
+        n = int(np.argmax(ok)) + 1 if ok.any() else H.shape[0]
+        hit = _SPURIOUS[key] = np.ascontiguousarray(H[:n])
+    return hit

@@ -297,6 +297,11 @@ class Envelope:
     max_tilt: float = np.radians(45.0)  # [rad]
     az_min: float = -np.inf  # [m/s^2], NED (up is negative)
     az_max: float = 0.95 * 9.80665
+    # How the thrust follows a tilt-limited demand: "vertical" keeps the vertical demand
+    # (PX4 ControlMath::limitTilt then thrust_z / cos(tilt); ArduPilot likewise), "project"
+    # projects the whole demand on the limited body axis (the paper's Eq. 2-3 vehicle,
+    # f = F~ . R e3, which climbs when the tilt limit cuts).
+    thrust: str = "vertical"
 
     def clip(self, a: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
         """``a`` itself when the vehicle can follow it, else a clipped copy."""
@@ -320,7 +325,16 @@ class Envelope:
         if xp is Scalar and not tilt and azc == az:
             return None
         s = xp.where(tilt, lim, 1.0) / xp.where(tilt, h, 1.0)  # lim / h where the limit cuts, else 1
-        return xp.stack([ax - ax * s, ay - ay * s, az - azc])
+        if self.thrust != "project":
+            return xp.stack([ax - ax * s, ay - ay * s, az - azc])
+        # the paper's vehicle: specific force f = g e3 - a, its direction n limited to the
+        # tilt (horizontal part scaled by s), the thrust f . n along n: a = g e3 - (f . n) n
+        fz = gravity - azc
+        nx, ny, nz = -ax * s, -ay * s, fz
+        nn = xp.sqrt(nx * nx + ny * ny + nz * nz)
+        nx, ny, nz = nx / nn, ny / nn, nz / nn
+        fn = -ax * nx - ay * ny + fz * nz
+        return xp.stack([ax + fn * nx, ay + fn * ny, az - (gravity - fn * nz)])
 
     @property
     def tan_tilt(self) -> float:

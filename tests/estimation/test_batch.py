@@ -19,6 +19,7 @@ import pytest
 from mavguard.estimation.calllog import CallLog
 from mavguard.estimation.engine import FORWARDED, Engine
 from mavguard.estimation.model import Reference
+from mavguard.estimation.validity import ModelError
 
 from .helpers import GAINS, POINT_MASS, RIGID_BODY
 
@@ -31,7 +32,19 @@ CONFIGS = {
     "lagaware-monitor": (RIGID_BODY, "none"),
     "lagaware-ismsc": (RIGID_BODY, "ismsc"),
     "lagaware-estimate": (RIGID_BODY, "estimate"),
+    # the model-error allowance (validity.py) on: the bounds' widening and F_hat's discount
+    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", ModelError(lag=0.3, sat=0.3, coupling=True)),
+    "rao-monitor-validity": (POINT_MASS, "none", ModelError(lag=0.3, sat=0.3, coupling=True)),
 }
+
+
+def _config(name):
+    guard, compensation, *err = CONFIGS[name]
+    cfg = guard.engine_config(GAINS, compensation=compensation)
+    if err:
+        from dataclasses import replace
+        cfg = replace(cfg, model_error=err[0])
+    return cfg, compensation
 
 
 def _setpoint(rng, kind, t, centre):
@@ -132,10 +145,9 @@ def _close(a, b, name, k):
 @pytest.mark.parametrize("name", list(CONFIGS))
 @pytest.mark.parametrize("seed", [1, 2])
 def test_batch_path_equals_step(name, seed):
-    guard, compensation = CONFIGS[name]
-    cfg = guard.engine_config(GAINS, compensation=compensation)
+    cfg, compensation = _config(name)
     calls, seq = random_flight(seed, cfg)
-    res = Engine(guard.engine_config(GAINS, compensation=compensation)).run_log(CallLog.from_calls(calls))
+    res = Engine(_config(name)[0]).run_log(CallLog.from_calls(calls))
     fast = res.outputs()
     assert len(fast) == len(seq)
     assert [(o.t, o.flag, o.compensated, o.compensating, o.restarted) for o in seq] == \
@@ -176,3 +188,16 @@ def test_batch_path_clips_where_step_does():
         object.__delattr__(env, "excess")
     assert clipped > 0
     assert math.isfinite(seq[-1].r)
+
+
+def test_the_validity_configurations_exercise_the_allowance():
+    """The model-error configurations above widen the bounds and discount F_hat on their
+    random flights (else their equivalence would prove nothing about it)."""
+    from dataclasses import replace
+    cfg, _ = _config("lagaware-ismsc-validity")
+    calls, seq = random_flight(1, cfg)
+    _, plain = random_flight(1, replace(cfg, model_error=ModelError()))
+    wider = [np.max(a.upper - b.upper) for a, b in zip(seq, plain) if a.t == b.t]
+    assert max(wider) > 1e-3
+    assert all(np.all(a.upper - a.lower >= b.upper - b.lower - 1e-9) for a, b in zip(seq, plain)
+               if a.t == b.t and not a.restarted)
