@@ -42,7 +42,7 @@ main loop (SCHED_LOOP_RATE = 400); here they run once per plant step (500 Hz in 
 mock vehicle).  Every ArduPilot loop is written with its ``dt`` (filters as
 ``calc_lowpass_alpha_dt``, integrators as ``x += ... * dt``, shaping with jerk * dt), so
 the loops are the same continuous-time design sampled 25% faster; their bandwidths
-(rate loop ~30 rad/s, position loops ~1-5 rad/s) are far below either Nyquist rate.
+(rate loop about 24 rad/s on AIRFRAME, position loops 1-5 rad/s) are far below either Nyquist rate.
 
 Not modelled (docs/mock_arducopter.md, "Simplified"): EKF, sensor noise and the gyro/
 accel filters (INS_GYRO_FILTER 20 Hz), the notch filters, motor spool states and the
