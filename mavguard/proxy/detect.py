@@ -70,16 +70,92 @@ class Estimator:
 
 
 class Estimators:
-    """The per-vehicle estimators: made by the detect stage, read by the compensate stage."""
+    """The per-vehicle estimators: made by the detect stage, read by the compensate stage.
 
-    def __init__(self, make_engine: Callable[[str], object], mode: str):
+    ``model_engine(mode, values)``: an engine for a vehicle whose model differs from the
+    configuration's (``values``: its [vehicle] values, ``config.GuardConfig.with_vehicle``);
+    None (a replay's collecting pass): ``set_model`` records the model, the engine stays.
+    ``base_model``: the values ``make_engine`` builds on, so that a vehicle confirming
+    them costs no rebuild."""
+
+    def __init__(self, make_engine: Callable[[str], object], mode: str,
+                 model_engine: Optional[Callable[[str, dict], object]] = None,
+                 base_model: Optional[dict] = None):
         self.make_engine = make_engine
+        self.model_engine = model_engine
+        self.base_model = base_model
         self.mode = mode  # what the user asked for: monitor | compensate
         self.by_sysid: dict[int, Estimator] = {}
+        self._models: dict[int, tuple[dict, dict]] = {}  # sysid -> (values, sources) in force
+        self._pending: dict[int, tuple[dict, dict]] = {}  # sysid -> the model waiting for an idle estimator
 
-    def new(self, sysid: int) -> Estimator:
+    def _engine(self, sysid: int):
+        m = self._models.get(sysid)
+        if m is None or self.model_engine is None:
+            return self.make_engine(self.mode)
+        return self.model_engine(self.mode, m[0])
+
+    # -- the vehicle's model ------------------------------------------------------------------
+    def set_model(self, sysid: int, values: dict, sources: dict) -> str:
+        """The vehicle ``sysid``'s model is now ``values`` ([vehicle] values), each key from
+        ``sources[key]`` ("vehicle:...", "config", "default").  Its estimator is rebuilt on
+        that model at once when it is idle; while it is handling an attack (a flag raised,
+        compensation engaged) the rebuild waits for it to be idle (``apply_pending``), so a
+        compensation in progress is never dropped.  Returns "applied", "deferred",
+        "unchanged" (the same values: only the sources were updated), "recorded" (no
+        ``model_engine``: nothing is rebuilt) or "failed: <why>" (the old engine stays)."""
+        old = self._models.get(sysid)
+        ref = old[0] if old is not None else self.base_model
+        if ref is not None and ref == values:
+            self._pending.pop(sysid, None)  # back to the model in force: nothing waits
+            self._models[sysid] = (values, sources)
+            return "unchanged"
+        if self.model_engine is None:
+            self._models[sysid] = (values, sources)
+            return "recorded"
+        est = self.by_sysid.get(sysid)
+        if est is not None and not self.idle(est):
+            self._pending[sysid] = (values, sources)
+            return "deferred"
+        return self._rebuild(sysid, values, sources)
+
+    def _rebuild(self, sysid: int, values: dict, sources: dict) -> str:
+        try:
+            engine = self.model_engine(self.mode, values)
+        except Exception as exc:  # noqa: BLE001 - a vehicle's values must not take the guard down
+            self._pending.pop(sysid, None)
+            return f"failed: {type(exc).__name__}: {exc}"
+        self._pending.pop(sysid, None)
+        self._models[sysid] = (values, sources)
+        if sysid in self.by_sysid:
+            self.new(sysid, engine)
+        return "applied"
+
+    @staticmethod
+    def idle(est: Estimator) -> bool:
+        """Not handling an attack: paused, or stepping with flag 0 and no compensation engaged."""
+        out = est.out
+        return not est.active or out is None or (out.flag == 0 and not out.compensating)
+
+    def apply_pending(self, sysid: int) -> Optional[str]:
+        """Rebuild on the deferred model if the estimator is idle now (the detect stage asks
+        before each sample); None when nothing waits or it is still busy."""
+        pend = self._pending.get(sysid)
+        est = self.by_sysid.get(sysid)
+        if pend is None or (est is not None and not self.idle(est)):
+            return None
+        return self._rebuild(sysid, *pend)
+
+    def model(self, sysid: int) -> Optional[tuple[dict, dict]]:
+        """(values, sources) in force for ``sysid``; None: the configuration's (no vehicle model yet)."""
+        return self._models.get(sysid)
+
+    def pending_model(self, sysid: int) -> Optional[tuple[dict, dict]]:
+        return self._pending.get(sysid)
+
+    def new(self, sysid: int, engine=None) -> Estimator:
         old = self.by_sysid.get(sysid)
-        est = Estimator(self.make_engine(self.mode), self.mode)
+        est = Estimator(self._engine(sysid) if engine is None else engine, self.mode)
         if old is not None:  # a replacement after an error keeps the vehicle's history
             est.fail_open, est.healthy_since = old.fail_open, old.healthy_since
             est.disabled_until, est.errors, est.error_times = old.disabled_until, old.errors, old.error_times
@@ -176,6 +252,8 @@ class DetectStage:
         est = self.estimators.get(v.sysid)
         if est is None:
             return
+        if self.estimators.pending_model(v.sysid) is not None:
+            est = self._apply_deferred(v, est)
         opts = g.opts
         now = g.clock()
         reason = None
@@ -231,6 +309,22 @@ class DetectStage:
             est.started_t = out.t  # the engine restarted itself (a gap, time back): warm-up again
         self._recover(v, est, now)
         g.dispatch("estimate", v, out, smp)
+
+    def _apply_deferred(self, v: VehicleState, est: Estimator) -> Estimator:
+        """A vehicle model that waited for the estimator to be idle: rebuilt on it now if it is."""
+        how = self.estimators.apply_pending(v.sysid)
+        if how is None:
+            return est
+        values, sources = self.estimators.model(v.sysid)
+        if how == "applied":
+            self.guard.event("model", "vehicle model applied (deferred while the estimator handled an attack); "
+                             "estimator restarted", "notice", v, how="applied after deferral",
+                             structure=values.get("structure"),
+                             model={k: {"value": values.get(k), "source": s} for k, s in sources.items()})
+        else:
+            self.guard.event("model_failed", f"mavguard: vehicle model not applied: {how[7:]}"[:150], "warning",
+                             v, statustext=True)
+        return self.estimators.get(v.sysid)
 
     def _error(self, v: VehicleState, est: Estimator, exc: Exception, now: float) -> None:
         g = self.guard

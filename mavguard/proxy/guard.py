@@ -16,6 +16,7 @@ which the loop received the datagram):
     vehicle_created(v)                       a new sysid was seen
     heartbeat(v, msg, wall)                  HEARTBEAT from the vehicle's autopilot
     command_ack(v, msg, wall)                COMMAND_ACK from the vehicle
+    param_value(v, msg, wall)                PARAM_VALUE from the vehicle's autopilot (asked for or not)
     reboot(v)                                the vehicle's clock went back: it rebooted
     state(v, msg, wall)                      every LOCAL_POSITION_NED
     sample(v, sample)                        the newest LOCAL_POSITION_NED, to estimate on
@@ -51,7 +52,7 @@ from typing import Callable, Optional
 from mavguard.protocol.build import encode_message
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.frames import Frame
-from mavguard.protocol.messages import Attitude, CommandAck, Heartbeat, LocalPositionNed, decode
+from mavguard.protocol.messages import Attitude, CommandAck, Heartbeat, LocalPositionNed, ParamValue, decode
 from mavguard.protocol.signing import Signer, Verdict, Verifier
 
 from .autopilot import AUTOPILOT_INVALID, MAV_TYPE_GCS
@@ -70,10 +71,11 @@ MSG_HEARTBEAT = Heartbeat.MSG_ID
 MSG_ATTITUDE = Attitude.MSG_ID
 MSG_LPN = LocalPositionNed.MSG_ID
 MSG_ACK = CommandAck.MSG_ID
+MSG_PARAM_VALUE = ParamValue.MSG_ID
 #: message ids from the vehicle that the stages need even without recording
-VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK))
+VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
 
-HOOKS = ("vehicle_created", "heartbeat", "command_ack", "reboot", "state", "sample", "estimate", "reference",
+HOOKS = ("vehicle_created", "heartbeat", "command_ack", "param_value", "reboot", "state", "sample", "estimate", "reference",
          "forwarded", "guard_setpoint", "raw", "guard_frame", "event", "status", "describe", "tick", "done")
 
 MAX_VEHICLES = 32
@@ -513,6 +515,13 @@ class Guard:
             if mid == MSG_ACK:
                 if v is not None:
                     self.dispatch("command_ack", v, msg, wall)
+                continue
+            if mid == MSG_PARAM_VALUE:
+                # the autopilot's own parameters (not a camera's or a gimbal's), as trusted as its
+                # telemetry: they set the model the estimator runs on
+                if (v is not None and v.compid is not None and tm.compid == v.compid
+                        and (not verify or self._verified(tm.frame, v))):
+                    self.dispatch("param_value", v, msg, wall)
                 continue
             if v is None:
                 v = self.vehicle(sysid)
