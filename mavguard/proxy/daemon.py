@@ -121,6 +121,7 @@ def build(args, log=None):
 
     from .alert import AlertStage
     from .compensate import CompensateStage
+    from .params import ParamsStage, config_model, model_values_of
     from .record import RecordStage
     from .status import StatusStage
     from .telemetry import TelemetryStage
@@ -157,6 +158,11 @@ def build(args, log=None):
     def make_engine(mode: str):
         return Engine(configs[mode])
 
+    def model_engine(mode: str, values: dict):
+        """An engine for a vehicle whose model the vehicle itself gave (proxy/params.py)."""
+        c = cfg.with_vehicle(values)
+        return Engine(c.engine_config(gains, compensation="none" if mode == "monitor" else comp_mode))
+
     opts = GuardOptions(mode=args.mode, signing_key=key, sysid=args.sysid, compid=args.compid,
                         request_rates=not args.no_rate_requests, max_behind=args.max_behind,
                         status_interval=args.status_interval)
@@ -179,20 +185,26 @@ def build(args, log=None):
         if recording:
             meta = {"program": PROGRAM, "mode": args.mode, "delivery": cfg.compensation.delivery,
                     "config": str(cfg.source), "gcs": gcs.url, "vehicle": vehicle.url,
-                    "config_toml": json.dumps(cfg.to_dict())}
+                    "config_toml": json.dumps(cfg.to_dict()),
+                    # the keys the user set (only those override the vehicle's values) and the
+                    # model before any vehicle spoke; each vehicle's is in /guard/events ("model")
+                    # and /guard/status
+                    "config_explicit": json.dumps(sorted(cfg.explicit)),
+                    "model": json.dumps(config_model(cfg))}
             record = RecordStage(args.record, args.tlog, metadata=meta)
     except OSError as exc:
         gcs.close()
         vehicle.close()
         raise UserError(f"cannot write the recording: {exc.strerror or exc}") from None
-    estimators = Estimators(make_engine, args.mode)
+    estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg))
     if record is not None:
         record.estimators = estimators
     compensate = CompensateStage(estimators, args.mode == "compensate", key, refresh=not args.no_refresh)
     alert = AlertStage(estimators, statustext=not args.no_statustext, warmup=cfg.detector.warmup)
+    params = ParamsStage(cfg, estimators)
     stages = [DetectStage(estimators), compensate,
               TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
-              alert, StatusStage(estimators, args.status_interval)]
+              params, alert, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
@@ -203,7 +215,7 @@ def build(args, log=None):
     info = {"mode": args.mode, "compensation": comp_mode if args.mode == "compensate" else "none",
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
-            "estimator": cfg.estimator.kind, "pipeline": args.pipeline}
+            "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg)}
     if args.mode == "compensate" and comp_mode == "none":
         guard.log({"event": "warning", "text": "--mode compensate with [compensation] mode = none: "
                    "nothing will be corrected"})

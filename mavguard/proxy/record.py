@@ -13,6 +13,11 @@ MCAP (``mavguard.recording.McapRecorder``, channels in ``recording/schemas.py``)
   ``/guard/estimate`` (F_hat, u_c), ``/guard/residuals`` (e_p, x_tilde, r, bounds,
   sigma) per estimator step, ``/guard/status`` (each status period) and
   ``/guard/events`` (alerts).  All carry ``t_vehicle`` and ``sysid``.
+* the model in force: the "mavguard" metadata record holds the configuration's
+  (``model``, ``config_explicit``: the keys the user set), each vehicle's model as the
+  guard applied it is a ``model`` event on ``/guard/events`` and a "mavguard.model"
+  metadata record (sysid, t_vehicle, the JSON of every value and its source), and each
+  ``/guard/status`` carries it per vehicle.
 
 tlog (``mavguard.recording.TlogWriter``): every frame in arrival order, the link
 number in the two low bits of the timestamp (MAVProxy's convention, ``msg._link`` in
@@ -32,6 +37,7 @@ flushed every tick, so a kill loses at most a fraction of a second.
 
 from __future__ import annotations
 
+import json
 from typing import Optional
 
 import numpy as np
@@ -41,7 +47,7 @@ from mavguard.protocol.frames import Frame
 from mavguard.protocol.setpoint import setpoint_content
 
 from .clock import us_of
-from .guard import GCS
+from .guard import GCS, _json_default, _nan_to_none
 
 __all__ = ["RecordStage", "LINK_FROM_VEHICLE", "LINK_ORIGINAL", "LINK_TO_GCS", "LINK_TO_VEHICLE"]
 
@@ -173,6 +179,11 @@ class RecordStage:
             extra = {k: val for k, val in ev.items() if k not in ("event", "severity", "text", "t_vehicle")}
             self.mcap.record("/guard/events", {"severity": ev["severity"], "kind": ev["event"],
                                                "text": ev["text"], **extra}, None, ev.get("t_vehicle"))
+            if ev["event"] == "model" and ev.get("model") is not None:
+                self.mcap.metadata("mavguard.model", {
+                    "sysid": ev.get("sysid"), "t_vehicle": ev.get("t_vehicle"),
+                    "structure": ev.get("structure"),
+                    "model": json.dumps(_nan_to_none(ev["model"]), default=_json_default)})
 
     # -- housekeeping ----------------------------------------------------------------------
     def _tick(self, now: float) -> None:

@@ -3,8 +3,11 @@
     mavguard: sys 1 px4 offboard | flag 1 under attack, compensated | |F_hat| 3.21 m/s^2 |
     telemetry 49.9 Hz | frames gcs>veh 1234 veh>gcs 5678 rewritten 200 | estimator 231 us
 
-(one line; a vehicle that is paused says why instead of the flag).  The same numbers go
-to the ``status`` hook as a dict, which the record stage writes to ``/guard/status``.
+(one line; a vehicle that is paused says why instead of the flag; the model in force
+closes it: ``model px4 kp 1.71/1.71/4 (vehicle)``).  The same numbers go to the
+``status`` hook as a dict, which the record stage writes to ``/guard/status``; each
+vehicle's entry is its summary (``Guard.summary``), with the model in force under
+"model": every value and its source (params stage).
 """
 
 from __future__ import annotations
@@ -17,6 +20,16 @@ import numpy as np
 from mavguard.estimation.detector import FLAG_NAMES
 
 __all__ = ["StatusStage"]
+
+
+def _model_part(model: Optional[dict]) -> str:
+    """`` | model px4 kp 1.71/1.71/4 (vehicle)``: the structure and the gain in force."""
+    if not model:
+        return ""
+    kp = model.get("kp") or {}
+    val, src = kp.get("value"), (kp.get("source") or "").split(":")[0]
+    gains = "" if not val else " kp " + "/".join(f"{x:g}" for x in val) + f" ({src})"
+    return f" | model {(model.get('structure') or {}).get('value')}{gains}"
 
 
 class StatusStage:
@@ -63,7 +76,7 @@ class StatusStage:
             rate = s["telemetry_rate_hz"]
             cost = s.get("step_cost_us")
             parts.append(f"{head} | {state}{fpart} | telemetry {'-' if rate is None else f'{rate:.1f}'} Hz"
-                         f" | estimator {'-' if cost is None else cost['mean']} us")
+                         f" | estimator {'-' if cost is None else cost['mean']} us" + _model_part(s.get("model")))
         frames = (f"frames gcs>veh {link.get('frames_gcs_to_vehicle', 0)} veh>gcs "
                   f"{link.get('frames_vehicle_to_gcs', 0)} rewritten {link.get('setpoints_rewritten', 0)}")
         line = "mavguard: " + (" || ".join(parts) if parts else "no vehicle yet") + " | " + frames

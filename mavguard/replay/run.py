@@ -24,6 +24,7 @@ from ..estimation.calllog import RESTART, CallLog
 from ..estimation.engine import FORWARDED, Engine
 from ..proxy.detect import DetectStage, Estimators
 from ..proxy.guard import Guard, GuardOptions
+from ..proxy.params import ParamsStage
 from .analysis import Track
 from .source import SourceInfo, events
 
@@ -144,15 +145,21 @@ def guard_pass(path: str, use_attitude: bool = True,
     return info, calls, evs
 
 
-def guard_calls(stream, use_attitude: bool = True) -> tuple[dict, list]:
+def guard_calls(stream, use_attitude: bool = True, config=None) -> tuple[dict, list]:
     """Batches of guard events (in arrival order) through the guard and the detect stage:
-    the engine calls it made per vehicle (sysid -> VehicleCalls) and the guard's events."""
+    the engine calls it made per vehicle (sysid -> VehicleCalls) and the guard's events.
+    The params stage reads the recorded PARAM_VALUEs as the live guard did (it sends
+    nothing): its "model" events say which model the live guard had in force, on
+    ``config`` (a GuardConfig; None: the defaults)."""
+    from ..config import GuardConfig
+
     estimators = Estimators(_Collect, "monitor")
     ev = _Events()
     # on the events' clock: every deadline (a sample waiting for its ATTITUDE) is met
     # before the first event received after it, as live, whatever the batch
     errors: list = []  # the guard's log: kept only for a stage's failure, which ends the replay
-    guard = Guard(_options(), [DetectStage(estimators), ev], clock=None,
+    params = ParamsStage(config if config is not None else GuardConfig.load(None), estimators, request=False)
+    guard = Guard(_options(), [DetectStage(estimators), params, ev], clock=None,
                   log=lambda line: errors.append(line) if '"stage_error"' in line else None,
                   use_attitude=use_attitude)
     process = guard.process
