@@ -70,6 +70,7 @@ class Setpoint:
     velocity: Optional[Vec3] = None
     acceleration: Optional[Vec3] = None
     yaw: Optional[float] = None
+    yaw_rate: Optional[float] = None  # [rad/s] feed-forward; only the px4 controller uses it
 
     def __post_init__(self):
         object.__setattr__(self, "position", _vec3(self.position, "position"))
@@ -80,6 +81,11 @@ class Setpoint:
             if not math.isfinite(yaw):
                 raise ValueError(f"yaw must be finite, got {self.yaw!r}")
             object.__setattr__(self, "yaw", yaw)
+        if self.yaw_rate is not None:
+            rate = float(self.yaw_rate)
+            if not math.isfinite(rate):
+                raise ValueError(f"yaw_rate must be finite, got {self.yaw_rate!r}")
+            object.__setattr__(self, "yaw_rate", rate)
 
 
 HOLD = Setpoint()
