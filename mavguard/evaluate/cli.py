@@ -168,11 +168,19 @@ def figures(records: list) -> dict:
             "flights_with_false_alarm": sum(1 for r in records if r["false_attack_flags"] or r["false_aud_flags"]),
             "flights_with_attack_flag": sum(1 for r in records if r["false_attack_flags"]),
             "flight_hours": round(hours, 4),
+            # the share of the time the detector had a verdict that it said "attack" / "AUD"
+            "attack_flag_time_fraction": _share(records, "attack_flag_s"),
+            "aud_flag_time_fraction": _share(records, "aud_flag_s"),
             "stage_errors": sum(r["stage_errors"] for r in records),
             "setpoints_refused_by_vehicle": sum(r["mock"]["setpoints_rejected"] for r in records),
             "flights_not_landed": sum(1 for r in records if r["end"] != "landed"),
             "detection_rate": None, "delay_median_s": None, "delay_p95_s": None,
             "by_kind": {k: by_kind[k] for k in _kind_order(by_kind)}}
+
+
+def _share(records: list, key: str) -> Optional[float]:
+    total = sum(r["verdict_s"] for r in records)
+    return round(sum(r[key] for r in records) / total, 4) if total > 0 else None
 
 
 def _kind_order(d) -> list:
@@ -283,6 +291,8 @@ def _print(results: dict, args) -> None:
                  for k, d in f["by_kind"].items()]
         print(_table(krows, ["maneuver", "segments", "attack", "AUD", "rewritten", "into s"]))
         ws = r["wall_s"]
+        print(f"under an attack flag {100 * (f['attack_flag_time_fraction'] or 0):.1f} % of the time the detector "
+              f"had a verdict, under an AUD flag {100 * (f['aud_flag_time_fraction'] or 0):.1f} %")
         print(f"stage errors {f['stage_errors']}, guard's own setpoints {f['guard_setpoints']}, setpoints the "
               f"vehicle refused {f['setpoints_refused_by_vehicle']}, flights not landed {f['flights_not_landed']}; "
               f"wall per flight median {statistics.median(ws):.2f} s, max {max(ws):.2f} s")

@@ -404,6 +404,7 @@ class _Observer:
         self.aud = False
         self.edges: list = []  # (t, "attack" | "aud", flag, compensated, |F_hat|, r, |e_p|)
         self.flag_time = {"attack": 0.0, "aud": 0.0}  # vehicle s under each flag
+        self.verdict_time = 0.0  # vehicle s with a verdict (estimating, past the warm-up)
         self._t: Optional[float] = None
         self.samples = 0
         self.events: list = []
@@ -417,6 +418,7 @@ class _Observer:
         att, aud = out.flag in (1, 3), out.flag in (2, 3)
         dt = 0.0 if self._t is None else min(max(out.t - self._t, 0.0), 0.5)
         self._t = out.t
+        self.verdict_time += dt
         for name, now, before in (("attack", att, self.attack), ("aud", aud, self.aud)):
             if now:
                 self.flag_time[name] += dt
@@ -614,6 +616,7 @@ def _summarise(flight, gcs, guard, obs, log_lines, counts, rewrites_by_kind, tra
         "false_aud_flags": sum(1 for a in alarms if a["type"] == "aud"),
         "attack_flag_s": round(obs.flag_time["attack"], 3),
         "aud_flag_s": round(obs.flag_time["aud"], 3),
+        "verdict_s": round(obs.verdict_time, 3),
         "alarms": alarms,
         "by_kind": by_kind,
         "gcs_setpoints": counts["gcs_setpoints"],
