@@ -9,7 +9,8 @@ arrays instead of one ``split`` per frame, with the same rules as ``frames.split
   marker and the payload, then CRC_EXTRA) matches; a message id without a known
   CRC_EXTRA is handed to ``split`` itself, which decides for it;
 * ``decode(sel, cls)`` gives the messages of frames ``sel`` as ``messages`` objects,
-  MAVLink 2's zero-truncated payloads padded as ``Message.from_payload`` pads them.
+  MAVLink 2's zero-truncated payloads padded as ``Message.from_payload`` pads them (a
+  class with its own ``from_payload``, PARAM_VALUE's and STATUSTEXT's strings, through it).
 
 It decides nothing about what the frames mean: that is the guard's.
 """
@@ -21,6 +22,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from .crc import CRC_EXTRA, TABLE
 from .frames import Frame, split
+from .messages import Message
 
 __all__ = ["FrameArray", "PAD"]
 
@@ -139,7 +141,11 @@ class FrameArray:
             return []
         M = rows(self.B, self.off[sel] + self.hl[sel], size).copy()
         M[np.arange(size) >= self.plen[sel][:, None]] = 0  # MAVLink 2 truncation: pad
-        return [cls(*t) for t in st.iter_unpack(M.tobytes())]
+        data = M.tobytes()
+        if cls.from_payload.__func__ is not Message.from_payload.__func__:  # its own (strings: to str)
+            fp = cls.from_payload
+            return [fp(data[k:k + size]) for k in range(0, len(data), size)]
+        return [cls(*t) for t in st.iter_unpack(data)]
 
     def frame(self, k: int) -> bytes:
         o = int(self.off[k])
