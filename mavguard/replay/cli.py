@@ -12,6 +12,7 @@ import numpy as np
 from ..estimation.detector import Detector
 from ..options import UserError, guard_config, guard_gains, write_json
 from .analysis import TruthError, read_attacker_log, truth_at
+from .fleet import add_options as add_fleet_options
 from .run import replay
 from .source import ReplayError, detect_format, mcap_metadata
 
@@ -27,7 +28,8 @@ def add_parser(sub):
                     "metrics of the paper's Section 6.4 for the whole flight and from each detected "
                     "attack onset, and (with --plots) figures. A file that breaks part-way is analysed "
                     "up to the break and the command then exits with status 1.")
-    p.add_argument("file", metavar="FILE", help="a .tlog or .mcap recording")
+    p.add_argument("file", metavar="FILE", help="a .tlog or .mcap recording (with --out: also a folder of "
+                                                "them or a quoted glob pattern)")
     p.add_argument("--config", metavar="FILE",
                    help="guard configuration (default: the one an MCAP recording names, else "
                         "configs/guard.toml)")
@@ -42,6 +44,7 @@ def add_parser(sub):
                         "attack and reports the estimation error")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (never shown on a pipe)")
     p.set_defaults(func=run_cli)
+    add_fleet_options(p, run_cli)  # many logs at once: replay/fleet.py, docs/fleet.md
     return p
 
 
