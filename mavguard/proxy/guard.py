@@ -88,6 +88,7 @@ SEVERITY = {"emergency": 0, "alert": 1, "critical": 2, "error": 3, "warning": 4,
 class GuardOptions:
     mode: str = "monitor"  # monitor | compensate
     signing_key: Optional[bytes] = None
+    signing_timestamp: int = 0  # the first signing timestamp (a restart: above the stored one, linksec.py)
     sysid: int = 255  # identity of the frames the guard sends to the vehicle
     compid: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER; to the GCS: (vehicle sysid, compid)
     request_rates: bool = True
@@ -138,8 +139,9 @@ class Guard:
             if hasattr(s, "attach"):
                 s.attach(self)
         key = options.signing_key
-        self.signer_vehicle = Signer(key, link_id=1) if key else None
-        self.signer_gcs = Signer(key, link_id=2) if key else None
+        ts0 = options.signing_timestamp
+        self.signer_vehicle = Signer(key, link_id=1, initial_timestamp=ts0) if key else None
+        self.signer_gcs = Signer(key, link_id=2, initial_timestamp=ts0) if key else None
         self.verifier = Verifier(key) if key else None
         self._seq: dict[tuple[int, int], int] = {}
         #: frames the guard originates: (direction, bytes); drained by the forwarding loop
