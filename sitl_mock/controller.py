@@ -35,10 +35,8 @@ import importlib
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Mapping, Optional
+from typing import Any, Mapping, Optional
 
-if TYPE_CHECKING:  # dynamics imports this module; the types only for annotations
-    from .dynamics import Params, Setpoint, State
 
 Vec3 = tuple[float, float, float]
 GRAVITY = 9.80665  # the same constant as dynamics.GRAVITY (kept here to avoid an import cycle)
@@ -144,81 +142,12 @@ class FlightController(ABC):
 
     # control ------------------------------------------------------------------------------
     @abstractmethod
-    def reset(self, state: "State") -> None:
+    def reset(self, state: Any) -> None:  # a dynamics.State
         """Ground contact or lift-off: clear integrators and shaping state; hold ``state``'s yaw."""
 
     @abstractmethod
-    def update(self, dt: float, sp: "Setpoint", st: "State") -> Command:
+    def update(self, dt: float, sp: Any, st: Any) -> Command:  # a dynamics.Setpoint, a dynamics.State
         """One control step of ``dt`` seconds towards ``sp`` from the true state ``st``."""
-
-
-# --------------------------------------------------------------------------------------
-# The paper's controller
-# --------------------------------------------------------------------------------------
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-class PaperController(FlightController):
-    """Pan et al.'s controller: Eq. 5 (position), Eq. 3 (attitude target), attitude law.
-
-      a_cmd = -kp (p - p_sp) - kv (v - v_sp) + a_sp              (Eq. 5, positive gains)
-      xi_d  = Eq. 3 of a_cmd and the yaw setpoint                 (dynamics.attitude_target)
-      f     = F~ . (R e3),  F~ = m (g e3 - a_cmd)                 (thrust along the body axis)
-      tau   = -K_xi (xi - xi_d) - K_w xi'                         (Eq. 5, sign corrected)
-
-    Its gains are the paper's Table 4 in ``model`` (a ``dynamics.Params``, read live, so
-    a face that changes ``model.kp`` changes the controller at once); it has no firmware
-    parameters of its own (``PARAMS`` is empty: the faces serve MPC_*/PSC_* derived from
-    kp/kv for it).  It is stateless; without a yaw setpoint it holds the initial yaw.
-    """
-
-    name = "paper"
-    PARAMS: dict[str, tuple[float, int, str]] = {}
-
-    def __init__(self, params: Optional[Mapping[str, float]] = None, *, airframe: Optional[Airframe] = None,
-                 yaw: float = 0.0, model: Optional["Params"] = None):
-        self.model = model if model is not None else dynamics.Params()
-        if airframe is None:
-            airframe = Airframe(self.model.mass, tuple(self.model.inertia), name="paper Table 4")
-        super().__init__(params, airframe=airframe, yaw=yaw)
-
-    def reset(self, state: "State") -> None:
-        pass  # stateless; the yaw hold stays the initial yaw, as it always has
-
-    def update(self, dt: float, sp: "Setpoint", st: "State") -> Command:
-        prm = self.model
-        p, v, xi, w = st.position, st.velocity, st.attitude, st.rates
-        # Position loop (Eq. 5) and desired attitude (Eq. 3).
-        a_cmd = dynamics.position_control(sp, p, v, prm)
-        yaw_d = sp.yaw if sp.yaw is not None else self.yaw0
-        phi_d, theta_d, _ = dynamics.attitude_target(a_cmd, yaw_d, prm)
-        # Thrust along the current body axis: f = F~ . R e3.
-        m = prm.mass
-        ph, th, ps = xi
-        b3 = (math.cos(ps) * math.sin(th) * math.cos(ph) + math.sin(ps) * math.sin(ph),
-              math.sin(ps) * math.sin(th) * math.cos(ph) - math.cos(ps) * math.sin(ph),
-              math.cos(th) * math.cos(ph))
-        f = m * (-a_cmd[0] * b3[0] - a_cmd[1] * b3[1] + (GRAVITY - a_cmd[2]) * b3[2])
-        f = max(0.0, f)
-        # Attitude loop (Eq. 5, sign corrected) on Euler angles and Euler rates.
-        sph, cph = math.sin(ph), math.cos(ph)
-        cth = math.cos(th)
-        rates = (w[0] + (w[1] * sph + w[2] * cph) * math.tan(th),
-                 w[1] * cph - w[2] * sph,
-                 (w[1] * sph + w[2] * cph) / cth)
-        err = (ph - phi_d, th - theta_d, _wrap(ps - yaw_d))
-        ka, kr = prm.k_att, prm.k_rate
-        tau = tuple(-ka[i] * err[i] - kr[i] * rates[i] for i in range(3))
-        vs = None
-        if sp.position is not None:
-            vs = sp.velocity or (0.0, 0.0, 0.0)
-        elif sp.velocity is not None:
-            vs = sp.velocity
-        elif sp.acceleration is None:
-            vs = (0.0, 0.0, 0.0)
-        return Command(f, tau, a_cmd, (phi_d, theta_d, yaw_d), vs)
 
 
 # --------------------------------------------------------------------------------------
@@ -228,7 +157,7 @@ class PaperController(FlightController):
 # name -> (module, class).  A module is imported when its controller is first asked for,
 # so a controller whose module is not there yet is a clear error, not an import failure.
 CONTROLLERS: dict[str, tuple[str, str]] = {
-    "paper": (__name__, "PaperController"),
+    "paper": ("sitl_mock.dynamics", "PaperController"),
     "px4": ("sitl_mock.px4", "Px4Controller"),
     "arducopter": ("sitl_mock.arducopter", "ArduCopterController"),
 }
@@ -262,8 +191,3 @@ def available_controllers() -> list[str]:
             continue
         out.append(name)
     return out
-
-
-# At the end: dynamics imports this module at its top, and this one uses dynamics'
-# position_control / attitude_target / Params at call time (either may be imported first).
-from . import dynamics  # noqa: E402

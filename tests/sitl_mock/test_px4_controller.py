@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from sitl_mock.controller import PaperController, controller_class
+from sitl_mock.controller import controller_class
+from sitl_mock.dynamics import PaperController
 from sitl_mock.dynamics import GRAVITY, Params, RigidBody, Setpoint, make_plant
 from sitl_mock.px4 import AIRFRAME, Px4Controller
 from sitl_mock.vehicle import STEP_US, Vehicle, VehicleConfig
