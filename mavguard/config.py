@@ -37,6 +37,7 @@ from .estimation.detector import DetectorConfig
 from .estimation.engine import COMPENSATION, DELIVERY, EngineConfig
 from .estimation.lagaware import LagAwareDesign
 from .estimation.model import Envelope, ResponseLag, VehicleModel
+from .estimation.validity import ModelError
 
 
 class ConfigError(ValueError):
@@ -78,6 +79,18 @@ class VehicleSection:
     acc_z_p: Optional[float] = None  # ArduPilot's vertical acceleration loop (PSC_ACCZ_P, _I), raw
     acc_z_i: Optional[float] = None
     params: bool = True  # read the model's parameters from the vehicle (false: this file only)
+    # the model's own error on a transient (estimation/validity.py, docs/theory.md section 13):
+    # d_lag, d_sat (relative), the memory tau_m of the held transient [s] (None: two time
+    # constants of the lag's envelope, 2 / (zeta wn) of the slowest lagged axis; 0 without
+    # lag), the vertical coupling term; 0, 0 turns the allowance off (the paper's exact model)
+    lag_error: float = 0.6
+    sat_error: float = 0.6
+    lag_memory: Optional[float] = None
+    coupling: bool = True
+    # how the thrust follows a tilt-limited demand (model.Envelope): "vertical" (PX4,
+    # ArduPilot), "project" (the paper's Eq. 2-3 vehicle), "auto": "project" for the
+    # structure "paper", else "vertical"
+    thrust: str = "auto"
 
 
 @dataclass
@@ -252,6 +265,10 @@ class GuardConfig:
             raise ConfigError("vehicle.lag_wn must be >= 0 and vehicle.lag_zeta > 0")
         if not 0 < v.max_tilt_deg < 90:
             raise ConfigError("vehicle.max_tilt_deg must be between 0 and 90 degrees")
+        if v.lag_error < 0 or v.sat_error < 0 or (v.lag_memory is not None and v.lag_memory < 0):
+            raise ConfigError("vehicle.lag_error, sat_error and lag_memory must be >= 0")
+        if v.thrust not in ("auto", "vertical", "project"):
+            raise ConfigError(f"vehicle.thrust must be auto, vertical or project, got {v.thrust!r}")
         if v.structure not in STRUCTURES:
             raise ConfigError(f"vehicle.structure must be one of {', '.join(STRUCTURES)}, got {v.structure!r}")
         v.ki = _vec(v.ki, 3, "vehicle.ki")
@@ -334,7 +351,19 @@ class GuardConfig:
         v = self.vehicle
         if not v.limits:
             return None
-        return Envelope(math.radians(v.max_tilt_deg), -math.inf if v.az_min is None else v.az_min, v.az_max)
+        thrust = v.thrust if v.thrust != "auto" else ("project" if self.resolved_structure() == "paper" else "vertical")
+        return Envelope(math.radians(v.max_tilt_deg), -math.inf if v.az_min is None else v.az_min, v.az_max,
+                        thrust=thrust)
+
+    def model_error(self) -> ModelError:
+        """The allowance for the model's own error (validity.py): [vehicle] lag_error,
+        sat_error, lag_memory, coupling."""
+        v = self.vehicle
+        memory = v.lag_memory
+        if memory is None:
+            lagged = [(w, z) for w, z in zip(v.lag_wn, v.lag_zeta) if w > 0]
+            memory = max(2.0 / (z * w) for w, z in lagged) if lagged else 0.0
+        return ModelError(lag=v.lag_error, sat=v.sat_error, coupling=v.coupling, memory=memory)
 
     def lag_aware_design(self) -> LagAwareDesign:
         """The lag-aware filter's intensities.  The process intensities in the file are
@@ -376,7 +405,7 @@ class GuardConfig:
                             delivery=c.delivery, rho=c.rho, phi=phi, u_max=c.u_max,
                             latency=c.latency, rate=t.rate, sigma_p=t.sigma_p, sigma_v=t.sigma_v,
                             noise_k=c.noise_k, accel_allowance=np.array(c.accel_allowance),
-                            envelope=self.envelope())
+                            envelope=self.envelope(), model_error=self.model_error())
 
 
 def config_summary(cfg: GuardConfig) -> dict[str, Any]:

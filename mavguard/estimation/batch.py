@@ -179,8 +179,12 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     stop = m
     env = cfg.envelope
     if env is not None:
-        Fprev = np.vstack([engine.F_ev[None, :], Fev[:-1]])  # both ends use F_hat (as evidence) of the step before
-        bad = env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
+        # both ends use F_hat of the step before: as evidence (less nu) or whole while
+        # compensating, which only conclude() decides, so a run stops where either clips
+        bad = env.excess(U0).any(axis=1)  # step() feeds the lag u_0 as the vehicle can follow it
+        for F, F0 in ((Fev, engine.F_ev), (Fh, engine.F_hat)):
+            Fprev = np.vstack([F0[None, :], F[:-1]])
+            bad |= env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
         if bad.any():
             stop = int(np.argmax(bad))
     if stop == 0:
@@ -193,12 +197,12 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
     up, lo = Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo]
     if val is not None:
-        D, M6 = val
+        D, M6, P = val
         up, lo = up + D[:m], lo - D[:m]
         n_taps = engine._hist.shape[0]
         hist = np.concatenate([engine._hist[::-1], M6[:m]])  # oldest first
         engine._hist = np.ascontiguousarray(hist[-n_taps:][::-1])
-        engine._delta, engine._mu = D[m - 1].copy(), M6[m - 1, :3].copy()
+        engine._delta, engine._mu, engine._peak = D[m - 1].copy(), M6[m - 1, :3].copy(), P[m - 1].copy()
         engine.F_ev = Fev[m - 1]
     else:
         engine.F_ev = Fh[m - 1]
@@ -221,8 +225,8 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     """The model-error allowance over a run (validity.py; Engine.step's block on rows):
     mu (13.1) at each sample, the bounds' widening Delta (13.2), the interval excess less
     Delta (in Y, in place), and F_hat less nu (13.3).  Returns (F_ev, (Delta, mu and its
-    rate bound as rows of 6))."""
-    mu = engine.allowance(Xs, U0)
+    rate bound as rows of 6, the held transient))."""
+    mu, P = engine.allowance(Xs, U0, None, dt, engine._peak)  # the run holds no sample whose u_0 the envelope clips
     M6 = np.concatenate([mu, engine.rate_allowance(Xs)], axis=1)
     D = engine.widening.run(engine._delta, dt, np.vstack([engine._mu[None, :], mu[:-1]]), mu)
     ex = OUT["excess"]
@@ -233,4 +237,4 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     full = np.concatenate([engine._hist[::-1][1:], M6])  # the n_taps - 1 samples before, oldest first
     win = np.lib.stride_tricks.sliding_window_view(full, n_taps, axis=0)  # (m, 6, n_taps), oldest first
     nu = np.einsum("mil,lij->mj", win[:, :, ::-1], H, optimize=True)
-    return shrink(Fh, nu), (D, M6)
+    return shrink(Fh, nu), (D, M6, P)

@@ -63,7 +63,7 @@ from .outputs import Output, RunResult  # noqa: F401 - re-exported: Engine's res
 from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
-from .validity import ModelError, Widening, allowance, shrink
+from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
 DELIVERY = ("accel", "offset")
@@ -180,6 +180,7 @@ class Engine:
         self._delta = np.zeros(6)  # the interval bounds' widening (13.2)
         self._hist = None  # mu at the last samples, newest first, for the bound nu on F_hat's spurious part (13.3)
         self._mu = None  # the allowance (13.1) at the last sample
+        self._peak = None  # the transient's size, held (validity.held)
         self.F_ev = np.zeros(3)  # F_hat less what the model's error explains: the evidence
 
     @property
@@ -221,7 +222,10 @@ class Engine:
         env = self.cfg.envelope
         if env is None:
             return u
-        e = env.excess(u + self.F_ev)
+        # the estimate as evidence (less what the model's error explains, 13.3), or the
+        # whole estimate once the compensation acts on it: then the attack is established
+        # and the vehicle executes sat(u_fwd + F_a), so that is what must saturate
+        e = env.excess(u + (self.F_hat if self.comp.on else self.F_ev))
         return u if e is None else u - e
 
     def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
@@ -271,6 +275,10 @@ class Engine:
             restarted = True
         rt = self.terms.of(ref)
         u_0 = control(x, rt)  # what the GCS's setpoint commands   (5)
+        env = self.cfg.envelope
+        s_0 = None if env is None else env.excess(u_0)
+        if s_0 is not None:
+            u_0 = u_0 - s_0  # as the vehicle can follow it: the lag and the ISMSC take what it flies
         if self.t is None:
             fwd = self._in_force(t)
             u_fwd = self._expected(x, rt if fwd is None else self.terms.of(fwd))
@@ -295,7 +303,7 @@ class Engine:
             self.F_ev = F_hat
         else:
             # the model's own error bound (13.1) widens the bounds (13.2) and discounts F_hat (13.3)
-            mu = self.allowance(X, u_0)
+            mu, self._peak = self.allowance(X, u_0, s_0, dt, self._peak if dt > 0 else None)
             if dt > 0:
                 self._delta = self.widening.step(self._delta, dt, self._mu, mu)
                 self._hist[1:] = self._hist[:-1]
@@ -316,13 +324,15 @@ class Engine:
         self.last = out
         return out
 
-    def allowance(self, X, u_0):
-        """mu of (13.1) for one sample or rows: the GCS's command u_0, the same through the
-        lag (the stacked system's lag_ref states) and what the envelope clips of it."""
+    def allowance(self, X, u_0, s_0, dt, peak):
+        """mu of (13.1) for one sample or rows, and the transient's size held
+        (``validity.held`` from ``peak``, the last sample's; None at a start): the GCS's
+        command u_0 as the vehicle can follow it, the same through the lag (the stacked
+        system's lag_ref states) and what the envelope clipped of it (``s_0``, None:
+        nothing)."""
         a0 = lag_output(X[..., self.sys.s_lr], u_0, self.sys.ClT, self.sys.DlT)
-        env = self.cfg.envelope
-        s0 = None if env is None else env.excess(u_0)
-        return allowance(self.err, u_0, a0, s0)
+        P = held(self.err, dt, peak, transient(self.err, u_0, a0, s_0))
+        return P + coupling(self.err, u_0, a0), P
 
     def rate_allowance(self, X):
         """The bound on the error of the acceleration's rate: d_lag times the rate of the

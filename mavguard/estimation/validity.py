@@ -8,12 +8,15 @@ thrust-vector rule the envelope approximates.  During a legitimate transient the
 e_a of the expected acceleration is therefore not inside the constant allowance m_bar;
 it is inside a bound that the transient itself gives, per axis,
 
-    mu = d_lag |u_0 - a_0| + d_sat |s(u_0)| 1 + e_z |u_0,h - a_0,h| (|u_0,h| + |a_0,h|) / g      (13.1)
+    mu = d_lag [|u_0,h - a_0,h|, |u_0,h - a_0,h|, |u_0,z - a_0,z|] + d_sat |s(u_0)| 1
+         + e_z |u_0,h - a_0,h| (|u_0,h| + |a_0,h|) / g                                      (13.1)
 
 with u_0 the command the GCS's setpoint gives (Eq. 5), a_0 the same through the lag
 (what the model expects achieved), s the envelope's excess, e_z the unit vector down:
   * d_lag, the relative error of the lag model on a transient: |e_a| <= d_lag |u - a|,
-    measured from step responses of the vehicle (``mavguard identify``; docs);
+    measured from step responses of the vehicle (``mavguard identify``; docs); the tilt
+    lags as a vector, so its error turns between the horizontal axes, which both take
+    the norm of the horizontal transient;
   * d_sat, the relative error of the envelope on the part it clips;
   * the vertical term, second order: with the tilt theta lagging its target theta_d,
     a thrust projected on the target attitude (PX4's collective = T_z / cos theta_d) or
@@ -60,24 +63,53 @@ class ModelError:
     lag: float = 0.0  # d_lag: |e_a| <= lag |u - a| on a transient
     sat: float = 0.0  # d_sat: |e_a| <= sat |s| where the envelope clips
     coupling: bool = False  # the vertical second-order term of a tilting thrust
+    memory: float = 0.0  # tau_m: the transient's size is held, decaying with this time constant [s]
 
     @property
     def active(self) -> bool:
         return self.lag > 0 or self.sat > 0 or self.coupling
 
 
-def allowance(err: ModelError, u0: np.ndarray, a0: np.ndarray, s0) -> np.ndarray:
-    """mu of (13.1) for one sample (3,) or rows (m, 3): u0 the GCS's command, a0 the
-    same through the lag, s0 the envelope's excess of u0 (None or zeros: nothing clipped)."""
+def transient(err: ModelError, u0: np.ndarray, a0: np.ndarray, s0) -> np.ndarray:
+    """The transient's size that (13.1) scales, one sample (3,) or rows (m, 3):
+    d_lag [|D_h|, |D_h|, |D_z|] + d_sat |s0|, D = u0 - a0 (u0 the GCS's command as the
+    vehicle can follow it, a0 the same through the lag, s0 what the envelope clipped,
+    None: nothing)."""
     d = u0 - a0
-    mu = err.lag * np.abs(d)
+    # the tilt lags as a vector: its error turns between x and y, so both horizontal
+    # axes take the norm of the horizontal transient
+    dh = np.hypot(d[..., 0], d[..., 1])
+    mu = err.lag * np.stack([dh, dh, np.abs(d[..., 2])], axis=-1)
     if s0 is not None and err.sat > 0:
         mu = mu + err.sat * np.sqrt(np.sum(s0 * s0, axis=-1, keepdims=True))
-    if err.coupling:
-        dh = np.hypot(d[..., 0], d[..., 1])
-        z = dh * (np.hypot(u0[..., 0], u0[..., 1]) + np.hypot(a0[..., 0], a0[..., 1])) / GRAVITY
-        mu = mu + np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
     return mu
+
+
+def coupling(err: ModelError, u0: np.ndarray, a0: np.ndarray) -> np.ndarray:
+    """The vertical second-order term of (13.1): |D_h| (|u0_h| + |a0_h|) / g on z."""
+    d = u0 - a0
+    z = np.hypot(d[..., 0], d[..., 1]) * (np.hypot(u0[..., 0], u0[..., 1]) + np.hypot(a0[..., 0], a0[..., 1]))
+    z = z / GRAVITY if err.coupling else 0.0 * z
+    return np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
+
+
+def held(err: ModelError, dt: float, prev, x: np.ndarray) -> np.ndarray:
+    """The transient's size held: P_k = max(x_k, e^(-dt / tau_m) P_k-1), for one sample
+    (``prev`` the last P, or None at a start) or rows (``prev`` the P before the first
+    row).  A lag model's error outlives the instant its transient is large (its phase
+    error shows when u - a crosses zero), so the bound keeps the recent peak for the
+    lag's own memory.  Rows: P_k = max_j x_j e^(-(k - j) dt / tau_m), a running maximum
+    in the log domain."""
+    if err.memory <= 0 or prev is None:
+        return x
+    c = dt / err.memory
+    if x.ndim == 1:
+        return np.maximum(x, math.exp(-c) * prev)
+    m = x.shape[0]
+    j = np.arange(1, m + 1)[:, None] * c
+    with np.errstate(divide="ignore"):
+        lx = np.concatenate([np.log(prev)[None, :], np.log(x) + j])
+    return np.exp(np.maximum.accumulate(lx, axis=0)[1:] - j)
 
 
 class Widening:

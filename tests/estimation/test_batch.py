@@ -33,7 +33,7 @@ CONFIGS = {
     "lagaware-ismsc": (RIGID_BODY, "ismsc"),
     "lagaware-estimate": (RIGID_BODY, "estimate"),
     # the model-error allowance (validity.py) on: the bounds' widening and F_hat's discount
-    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", ModelError(lag=0.3, sat=0.3, coupling=True)),
+    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", ModelError(lag=0.3, sat=0.3, coupling=True, memory=0.2)),
     "rao-monitor-validity": (POINT_MASS, "none", ModelError(lag=0.3, sat=0.3, coupling=True)),
 }
 
