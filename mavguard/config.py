@@ -21,6 +21,8 @@ vehicle's value, then the built-in default.
     [estimator]      kind = "lagaware" | "rao", attack_omega and the Kalman intensities
     [compensation]   mode = "none" | "estimate" | "ismsc", delivery, rho, phi, u_max, latency
     [design]         the LMI regions used by ``mavguard design``
+    [signing]        key_file, state_file, state_interval, unsigned_gcs, link_ids
+                     (MAVLink 2 signing of the links, proxy/linksec.py)
 """
 
 from __future__ import annotations
@@ -145,10 +147,23 @@ class DesignSection:
     rao_radius: float = 50.0
 
 
+@dataclass
+class SigningSection:
+    """MAVLink 2 signing (proxy/linksec.py, docs/proxy.md "Signing"); paths relative to the file."""
+
+    key_file: Optional[str] = None  # 64 hex digits or a passphrase (MAVProxy's SHA-256)
+    state_file: Optional[str] = None  # the last timestamp; default KEY_FILE.state
+    state_interval: float = 10.0  # wall s between writes of the timestamp (the spec: at least 1/min)
+    # unsigned GCS frames when the guard has a key: "reject" (default: dropped), or "local":
+    # signed by the guard if the GCS link is reachable from this machine only
+    unsigned_gcs: str = "reject"
+    link_ids: list = field(default_factory=list)  # GCS signing link ids accepted; empty: any
+
+
 SECTIONS = {"vehicle": VehicleSection, "disturbance": DisturbanceSection,
             "telemetry": TelemetrySection, "detector": DetectorConfig,
             "estimator": EstimatorSection, "compensation": CompensationSection,
-            "design": DesignSection}
+            "design": DesignSection, "signing": SigningSection}
 
 
 def _section(cls, table: dict, name: str):
@@ -177,6 +192,7 @@ class GuardConfig:
     estimator: EstimatorSection = field(default_factory=EstimatorSection)
     compensation: CompensationSection = field(default_factory=CompensationSection)
     design: DesignSection = field(default_factory=DesignSection)
+    signing: SigningSection = field(default_factory=SigningSection)
     source: Optional[str] = None
     #: the keys the user set ("section.key"): they override what the vehicle reports
     explicit: frozenset = frozenset()
@@ -329,6 +345,18 @@ class GuardConfig:
         if c.rho < 0 or (c.phi is not None and c.phi <= 0) or c.u_max <= 0:
             raise ConfigError("compensation needs rho >= 0, phi > 0 and u_max > 0")
         c.accel_allowance = _vec(c.accel_allowance, 3, "compensation.accel_allowance")
+        sg = self.signing
+        for k in ("key_file", "state_file"):
+            if getattr(sg, k) is not None and not (isinstance(getattr(sg, k), str) and getattr(sg, k)):
+                raise ConfigError(f"signing.{k} must be a file name")
+        if sg.unsigned_gcs not in ("reject", "local"):
+            raise ConfigError(f"signing.unsigned_gcs must be 'reject' or 'local', got {sg.unsigned_gcs!r}")
+        if isinstance(sg.state_interval, bool) or not isinstance(sg.state_interval, (int, float)) \
+                or not 0 < sg.state_interval <= 60:
+            raise ConfigError("signing.state_interval must be 0 < s <= 60 (the spec: store it at least once a minute)")
+        if not isinstance(sg.link_ids, list) or not all(
+                isinstance(x, int) and not isinstance(x, bool) and 0 <= x <= 255 for x in sg.link_ids):
+            raise ConfigError(f"signing.link_ids must be a list of link ids 0..255, got {sg.link_ids!r}")
 
     # -- what the estimation core needs -------------------------------------------
     @property
