@@ -23,7 +23,8 @@ from mavguard.sched import MAX_PRIORITY, realtime
 
 from .detect import DetectStage, Estimators
 from .guard import Guard, GuardOptions
-from .links import LinkError, open_link
+from . import linksec
+from .links import LinkError, is_local, open_link
 from .loop import Forwarder, StopFlag
 
 __all__ = ["add_parser", "run", "build", "PROGRAM"]
@@ -43,10 +44,13 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--gcs", required=True, metavar="URL",
                    help="the GCS side: udpin:HOST:PORT listens (PORT 0: a free port, named in the ready "
                         "line), udpout:HOST:PORT sends to a GCS listening there (QGroundControl: "
-                        "udpout:127.0.0.1:14550)")
+                        "udpout:127.0.0.1:14550), tcpin:HOST:PORT accepts TCP clients, tcp:HOST:PORT "
+                        "connects (reconnecting), serial:DEVICE:BAUD a serial port")
     p.add_argument("--vehicle", required=True, metavar="URL",
-                   help="the vehicle side: udpout:HOST:PORT to a vehicle listening there, or "
-                        "udpin:HOST:PORT for a vehicle that sends to us")
+                   help="the vehicle side: udpout:HOST:PORT to a vehicle listening there, "
+                        "udpin:HOST:PORT for a vehicle that sends to us, tcp:HOST:PORT to a TCP server "
+                        "(SITL: tcp:127.0.0.1:5760), tcpin:HOST:PORT, or serial:DEVICE:BAUD "
+                        "(serial:/dev/ttyACM0:921600)")
     p.add_argument("--config", metavar="FILE", help="guard configuration (default: configs/guard.toml)")
     p.add_argument("--gains", metavar="FILE", help="gains file (default: configs/gains/default.json)")
     p.add_argument("--mode", choices=("monitor", "compensate"), default="monitor",
@@ -66,9 +70,19 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(default: the config's [compensation] latency)")
     p.add_argument("--record", metavar="OUT.mcap", help="record raw frames and decoded channels to MCAP")
     p.add_argument("--tlog", metavar="OUT.tlog", help="record both directions to a tlog (MAVProxy, QGC)")
+    p.add_argument("--signing-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key: a file holding 64 hex digits or a passphrase (hashed as "
+                        "MAVProxy's 'signing setup' does: SHA-256); default: the config's [signing] "
+                        "key_file.  With a key only signed GCS frames reach the vehicle (unsigned, forged, "
+                        "replayed: dropped and counted); the guard signs what it sends, verifies the "
+                        "telemetry it estimates on, re-signs the setpoints it rewrites (docs/proxy.md, "
+                        "'Signing')")
     p.add_argument("--signing-key", metavar="HEX",
-                   help="MAVLink 2 signing key (64 hex digits): sign what the guard sends, verify the "
-                        "telemetry it estimates on, re-sign the setpoints it rewrites")
+                   help="the signing key itself (64 hex digits), for tests: a command line is visible "
+                        "to every user of the machine (ps); use --signing-key-file")
+    p.add_argument("--signing-state", metavar="FILE",
+                   help="where the last signing timestamp is kept across restarts (default: the "
+                        "config's [signing] state_file, else KEY_FILE.state)")
     p.add_argument("--sysid", type=int, default=255, help="system id of the frames the guard sends to the vehicle")
     p.add_argument("--compid", type=int, default=191,
                    help="component id of the guard (to the GCS it speaks as this component of the vehicle)")
@@ -98,18 +112,6 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 def _cli_entry(args) -> int:
     return run(args)
-
-
-def _signing_key(text: Optional[str]) -> Optional[bytes]:
-    if text is None:
-        return None
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise UserError("--signing-key must be 64 hex digits (32 bytes)") from None
-    if len(key) != 32:
-        raise UserError(f"--signing-key must be 64 hex digits (32 bytes), got {len(text)} digits")
-    return key
 
 
 def build(args, log=None):
@@ -146,7 +148,6 @@ def build(args, log=None):
     except ConfigError as exc:
         raise UserError(str(exc)) from None
     gains = guard_gains(args.gains)
-    key = _signing_key(args.signing_key)
     comp_mode = cfg.compensation.mode
     try:
         configs = {"monitor": cfg.engine_config(gains, compensation="none"),
@@ -163,9 +164,6 @@ def build(args, log=None):
         c = cfg.with_vehicle(values)
         return Engine(c.engine_config(gains, compensation="none" if mode == "monitor" else comp_mode))
 
-    opts = GuardOptions(mode=args.mode, signing_key=key, sysid=args.sysid, compid=args.compid,
-                        request_rates=not args.no_rate_requests, max_behind=args.max_behind,
-                        status_interval=args.status_interval)
     recording = bool(args.record or args.tlog)
     for path in (args.record, args.tlog):
         if path:
@@ -180,6 +178,21 @@ def build(args, log=None):
         if gcs is not None:
             gcs.close()
         raise UserError(f"{exc}") from None
+    try:  # the key, the stored timestamp, the gates every received frame passes (linksec.py)
+        sig = linksec.setup(getattr(args, "signing_key", None), getattr(args, "signing_key_file", None),
+                            getattr(args, "signing_state", None), getattr(cfg, "signing", None),
+                            os.path.dirname(os.path.abspath(cfg.source)) if cfg.source else None,
+                            is_local(gcs))
+    except linksec.SigningError as exc:
+        gcs.close()
+        vehicle.close()
+        raise UserError(str(exc)) from None
+    key = sig.key
+    gcs, vehicle = linksec.GatedLink(gcs, sig.gcs_gate), linksec.GatedLink(vehicle, sig.vehicle_gate)
+    opts = GuardOptions(mode=args.mode, signing_key=key, signing_timestamp=sig.start_timestamp,
+                        sysid=args.sysid, compid=args.compid,
+                        request_rates=not args.no_rate_requests, max_behind=args.max_behind,
+                        status_interval=args.status_interval)
     record = None
     try:
         if recording:
@@ -204,7 +217,7 @@ def build(args, log=None):
     params = ParamsStage(cfg, estimators)
     stages = [DetectStage(estimators), compensate,
               TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
-              params, alert, StatusStage(estimators, args.status_interval)]
+              params, alert, sig.stage, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
@@ -216,6 +229,9 @@ def build(args, log=None):
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
             "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg)}
+    info.update(sig.info())
+    for text in sig.warnings:
+        guard.log({"event": "warning", "text": text})
     if args.mode == "compensate" and comp_mode == "none":
         guard.log({"event": "warning", "text": "--mode compensate with [compensation] mode = none: "
                    "nothing will be corrected"})
@@ -252,7 +268,7 @@ def run(args) -> int:
         pass
     _emit({"event": "ready", "program": PROGRAM, "pid": os.getpid(), "gcs": fwd.gcs.url,
            "vehicle": fwd.vehicle.url, **info, "record": args.record, "tlog": args.tlog,
-           "signing": args.signing_key is not None, "duration": args.duration, "realtime": rt})
+           "duration": args.duration, "realtime": rt})
     reason = "stopped"
     try:
         reason = fwd.run(stop, args.duration)
@@ -283,4 +299,5 @@ def summary(fwd, guard, record, alert, reason: str, wall: float) -> dict:
                       "longest_loop_gap_ms": round(1e3 * fwd.longest_gap, 3)},
             "vehicles": {str(k): guard.summary(v) for k, v in guard.vehicles.items()},
             "flags": flags, "recording": {} if record is None else record.counts(),
+            "signing": next((s.document() for s in guard.stages if isinstance(s, linksec.SigningStage)), None),
             "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}
