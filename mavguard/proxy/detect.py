@@ -259,6 +259,8 @@ class DetectStage:
         reason = None
         if now < est.disabled_until:
             reason = "estimator off after repeated errors"
+        elif v.transition is not None:
+            reason = f"{v.transition} accepted: the mode is changing"
         elif not v.following:
             reason = f"vehicle in {v.mode}{'' if v.armed else ', disarmed'}: not tracking setpoints"
         elif smp.ref is None:

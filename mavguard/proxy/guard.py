@@ -74,6 +74,13 @@ MSG_ACK = CommandAck.MSG_ID
 MSG_PARAM_VALUE = ParamValue.MSG_ID
 #: message ids from the vehicle that the stages need even without recording
 VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
+# Commands after whose acceptance the vehicle may no longer track setpoints (it lands,
+# returns, takes off, changes mode, starts a mission, disarms): the estimator pauses until
+# the next HEARTBEAT shows the mode, instead of reading up to 1 s of a landing as an attack.
+# (MAV_CMD_*; SET_MODE's own id, 11, is what ArduPilot's GCS_MAVLINK::handle_set_mode acks.)
+MODE_COMMANDS = {11: "SET_MODE", 20: "NAV_RETURN_TO_LAUNCH", 21: "NAV_LAND", 22: "NAV_TAKEOFF",
+                 176: "DO_SET_MODE", 300: "MISSION_START", 400: "COMPONENT_ARM_DISARM"}
+MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS = 0, 5
 
 HOOKS = ("vehicle_created", "heartbeat", "command_ack", "param_value", "reboot", "state", "sample", "estimate", "reference",
          "forwarded", "guard_setpoint", "raw", "guard_frame", "event", "status", "describe", "tick", "done")
@@ -511,11 +518,15 @@ class Guard:
                 v.compid = tm.compid
                 v.autopilot, v.mav_type = msg.autopilot, msg.type
                 v.base_mode, v.custom_mode = msg.base_mode, msg.custom_mode
+                v.transition = None
                 self.dispatch("heartbeat", v, msg, wall)
                 continue
             v = self.vehicles.get(sysid)
             if mid == MSG_ACK:
                 if v is not None:
+                    name = MODE_COMMANDS.get(msg.command)
+                    if name is not None and msg.result in (MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS):
+                        v.transition = name  # until the next HEARTBEAT says which mode it flies
                     self.dispatch("command_ack", v, msg, wall)
                 continue
             if mid == MSG_PARAM_VALUE:

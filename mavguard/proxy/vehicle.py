@@ -110,6 +110,9 @@ class VehicleState:
     mav_type: Optional[int] = None
     base_mode: Optional[int] = None
     custom_mode: Optional[int] = None
+    # a mode-changing command the vehicle accepted (COMMAND_ACK) since its last HEARTBEAT:
+    # it may already fly another mode the 1 Hz HEARTBEAT has not shown yet
+    transition: Optional[str] = None
     clock: VehicleClock = field(default_factory=VehicleClock)
     rate: RateMeter = field(default_factory=RateMeter)
     attitude_rate: RateMeter = field(default_factory=RateMeter)
