@@ -13,6 +13,8 @@ The rules are ``split``'s (frames.py), applied to the buffered bytes:
   frames behind it);
 * a candidate that runs past the end of what was received is kept, not discarded,
   until the bytes that complete it arrive (at most one frame, 280 bytes, is held);
+  a frame found inside those bytes goes out at once only if its CRC verifies (one
+  with an unknown msgid may be the held frame's payload: it waits);
 * bytes before the first marker are garbage.
 
 Garbage is counted (``garbage_bytes``) and dropped: it is not forwarded, since a
@@ -24,7 +26,7 @@ from __future__ import annotations
 from typing import Mapping
 
 from .crc import CRC_EXTRA
-from .frames import Frame, GarbageReason, _probe, split
+from .frames import CrcStatus, Frame, GarbageReason, _probe, split
 
 __all__ = ["StreamFramer", "MAX_FRAME"]
 
@@ -35,10 +37,11 @@ MAX_FRAME = 280
 class StreamFramer:
     """Reassemble MAVLink frames from a byte stream; one instance per connection."""
 
-    __slots__ = ("_buf", "crc_extra", "frames", "garbage_bytes", "bytes_in")
+    __slots__ = ("_buf", "_skip", "crc_extra", "frames", "garbage_bytes", "bytes_in")
 
     def __init__(self, crc_extra: Mapping[int, int] = CRC_EXTRA):
         self._buf = b""
+        self._skip = 0  # frames of the held bytes ending at or before this were emitted already
         self.crc_extra = crc_extra
         self.frames = 0
         self.garbage_bytes = 0
@@ -52,6 +55,7 @@ class StreamFramer:
     def reset(self) -> None:
         """Forget a partial frame (the connection was closed and reopened)."""
         self._buf = b""
+        self._skip = 0
 
     def feed(self, chunk: bytes) -> list[bytes]:
         """The frames completed by ``chunk`` (each as its own ``bytes``), in order."""
@@ -59,37 +63,52 @@ class StreamFramer:
         data = self._buf + chunk if self._buf else bytes(chunk)
         if not data:
             return []
+        n = len(data)
         items = split(data, self.crc_extra)
+        hold = self._hold_from(data, items)
+        skip = self._skip
         out = []
-        tail = b""
-        last = len(items) - 1
-        for i, it in enumerate(items):
-            if type(it) is Frame:
-                out.append(it.raw)
+        emitted_end = 0
+        for it in items:
+            if it.offset >= hold:
+                # inside the span of a frame still arriving: only a CRC-verified frame goes
+                # now (an unverifiable one may be that frame's payload); the rest waits
+                if type(it) is Frame and it.crc_status is CrcStatus.OK and it.end > skip:
+                    out.append(it.raw)
+                    emitted_end = it.end
                 continue
-            if i == last:
-                keep = self._tail_start(data, it.offset, it.end)
-                if keep is not None:
-                    self.garbage_bytes += keep - it.offset
-                    tail = data[keep:]
-                    continue
-            self.garbage_bytes += it.end - it.offset
-        self._buf = tail
+            if type(it) is Frame:
+                if it.end > skip:
+                    out.append(it.raw)
+            else:
+                self.garbage_bytes += min(it.end, hold) - it.offset
+        if hold < n:
+            self._buf = data[hold:]
+            self._skip = max(emitted_end, skip) - hold if max(emitted_end, skip) > hold else 0
+        else:
+            self._buf = b""
+            self._skip = 0
         self.frames += len(out)
         return out
 
-    def _tail_start(self, data: bytes, lo: int, n: int):
-        """The first marker in the trailing garbage [lo, n) whose frame is only cut short
-        (it may complete with the next chunk), or None."""
+    def _hold_from(self, data: bytes, items) -> int:
+        """The first marker, in the garbage of the last MAX_FRAME bytes, whose frame is only
+        cut short (it may complete with the next chunk); ``len(data)`` if none."""
+        n = len(data)
         table = self.crc_extra
-        q = max(lo, n - MAX_FRAME)
-        while q < n:
-            a = data.find(b"\xfd", q, n)
-            b = data.find(b"\xfe", q, n)
-            if a < 0 and b < 0:
-                return None
-            q = b if a < 0 or (0 <= b < a) else a
-            if _probe(data, q, n, table) is GarbageReason.TRUNCATED:
-                return q
-            q += 1
-        return None
+        lo = n - MAX_FRAME
+        for it in items:
+            if type(it) is Frame or it.end <= lo:
+                continue
+            q = max(it.offset, lo)
+            hi = it.end
+            while q < hi:
+                a = data.find(b"\xfd", q, hi)
+                b = data.find(b"\xfe", q, hi)
+                if a < 0 and b < 0:
+                    break
+                q = b if a < 0 or (0 <= b < a) else a
+                if _probe(data, q, n, table) is GarbageReason.TRUNCATED:
+                    return q
+                q += 1
+        return n
