@@ -1,4 +1,4 @@
-"""Setpoint semantics of SET_POSITION_TARGET_LOCAL_NED, and rewriting one.
+"""Setpoint semantics of SET_POSITION_TARGET_LOCAL_NED and _GLOBAL_INT, and rewriting one.
 
 ``type_mask`` (POSITION_TARGET_TYPEMASK) has one bit per field and a set bit
 means *ignore* that field: x, y, z = 0x1, 0x2, 0x4; vx, vy, vz = 0x8, 0x10, 0x20;
@@ -17,8 +17,15 @@ Masks seen in the field:
 
 The values are expressed in ``coordinate_frame``: MAV_FRAME_LOCAL_NED (1) is
 absolute in the local NED frame, LOCAL_OFFSET_NED (7) is relative to the current
-position, BODY_NED (8) and BODY_OFFSET_NED (9) are body-aligned.  Only LOCAL_NED
-carries an absolute desired trajectory p_d in the sense of the guard.
+position, BODY_NED (8) and BODY_OFFSET_NED (9) are body-aligned.  LOCAL_NED carries
+the absolute desired trajectory p_d directly; the others become one with the vehicle's
+pose when it receives them (``proxy.autopilot``).
+
+SET_POSITION_TARGET_GLOBAL_INT (86) has the same type_mask and fields, but its
+position is lat_int / lon_int (1e-7 degree) and alt in metres, in ``GlobalFrame``:
+GLOBAL_INT (5, AMSL), GLOBAL_RELATIVE_ALT_INT (6, above home), GLOBAL_TERRAIN_ALT_INT
+(11, above the terrain), or their float-named twins 0, 3, 10 that ArduPilot also
+accepts; velocity and acceleration are NED.  ``replace_setpoint`` rewrites either.
 """
 
 from __future__ import annotations
@@ -31,12 +38,14 @@ from typing import Optional, Sequence, Union
 
 from .errors import LocalProtocolError, RemoteProtocolError, SigningKeyRequired
 from .frames import IFLAG_SIGNED, CrcStatus, Frame, build_frame, parse_frame
+from .globalpos import SetPositionTargetGlobalInt
 from .messages import SetPositionTargetLocalNed
 from .signing import sign_frame, signature_valid
 
 __all__ = [
     "TypeMask",
     "CoordinateFrame",
+    "GlobalFrame",
     "POSITION_IGNORE",
     "VELOCITY_IGNORE",
     "ACCELERATION_IGNORE",
@@ -98,6 +107,18 @@ class CoordinateFrame(enum.IntEnum):
     BODY_FRD = 12
     LOCAL_FRD = 20
     LOCAL_FLU = 21
+
+
+class GlobalFrame(enum.IntEnum):
+    """MAV_FRAME values of SET_POSITION_TARGET_GLOBAL_INT (GCS_Mavlink.cpp accepts all six;
+    PX4's mavlink_receiver.cpp the three _INT ones)."""
+
+    GLOBAL = 0
+    GLOBAL_RELATIVE_ALT = 3
+    GLOBAL_INT = 5
+    GLOBAL_RELATIVE_ALT_INT = 6
+    GLOBAL_TERRAIN_ALT = 10
+    GLOBAL_TERRAIN_ALT_INT = 11
 
 
 Axes = tuple[Optional[float], Optional[float], Optional[float]]
@@ -179,8 +200,10 @@ def setpoint_content(sp: SetPositionTargetLocalNed) -> SetpointContent:
 
 
 _MSG = SetPositionTargetLocalNed
-_SIZE = _MSG._STRUCT.size  # 53
+_MSG_GLOBAL = SetPositionTargetGlobalInt
+_SIZE = _MSG._STRUCT.size  # 53, both messages
 _VEC = struct.Struct("<fff")
+_LATLONALT = struct.Struct("<iif")
 _U16 = struct.Struct("<H")
 _F32_MAX = 3.4028234663852886e38
 # byte offsets in the payload (wire order: time_boot_ms, x..z, vx..vz, afx..afz, yaw, yaw_rate, type_mask, ...)
@@ -198,6 +221,19 @@ def _vector(name: str, value: Sequence[float]) -> tuple[float, float, float]:
     return x, y, z
 
 
+def _latlonalt(value) -> tuple[int, int, float]:
+    try:
+        lat, lon, alt = value
+        lat_i, lon_i, alt_f = int(lat), int(lon), float(alt)
+    except (TypeError, ValueError) as exc:
+        raise LocalProtocolError(f"position must be (lat_int, lon_int, alt), got {value!r}") from exc
+    if lat_i != lat or lon_i != lon or not (-900000000 <= lat_i <= 900000000 and -1800000000 <= lon_i <= 1800000000):
+        raise LocalProtocolError(f"lat_int / lon_int must be 1e-7 degree integers in range, got {value!r}")
+    if not math.isfinite(alt_f) or abs(alt_f) > _F32_MAX:
+        raise LocalProtocolError(f"alt must be a finite float32, got {value!r}")
+    return lat_i, lon_i, alt_f
+
+
 def replace_setpoint(
     frame: Union[Frame, bytes],
     position: Optional[Sequence[float]] = None,
@@ -207,7 +243,10 @@ def replace_setpoint(
     *,
     signing_key: Optional[bytes] = None,
 ) -> bytes:
-    """A new SET_POSITION_TARGET_LOCAL_NED frame with some fields replaced.
+    """A new SET_POSITION_TARGET_LOCAL_NED (or _GLOBAL_INT) frame with some fields replaced.
+
+    For SET_POSITION_TARGET_GLOBAL_INT, ``position`` is (lat_int, lon_int, alt): two
+    int32 1e-7 degree values and the altitude in metres.
 
     Every other payload byte is copied from the original (so NaNs in ignored
     fields, time_boot_ms, targets, frame and yaw keep their exact bits); header
@@ -230,9 +269,13 @@ def replace_setpoint(
     """
     if not isinstance(frame, Frame):
         frame = parse_frame(frame)
-    if frame.msgid != _MSG.MSG_ID:
-        raise LocalProtocolError(f"not a SET_POSITION_TARGET_LOCAL_NED frame: {frame!r}")
-    if frame.crc_status is not CrcStatus.OK and not frame.check_crc(_MSG.CRC_EXTRA):
+    if frame.msgid == _MSG.MSG_ID:
+        cls = _MSG
+    elif frame.msgid == _MSG_GLOBAL.MSG_ID:
+        cls = _MSG_GLOBAL
+    else:
+        raise LocalProtocolError(f"not a SET_POSITION_TARGET_LOCAL_NED or _GLOBAL_INT frame: {frame!r}")
+    if frame.crc_status is not CrcStatus.OK and not frame.check_crc(cls.CRC_EXTRA):
         raise RemoteProtocolError(f"bad CRC on setpoint frame {frame!r}")
     if frame.signed:
         if signing_key is None:
@@ -255,7 +298,10 @@ def replace_setpoint(
             continue
         if type_mask is not None and type_mask & bits:
             raise LocalProtocolError(f"type_mask {type_mask:#x} ignores the {name} being set")
-        _VEC.pack_into(payload, offset, *_vector(name, value))
+        if cls is _MSG_GLOBAL and offset == _OFF_POSITION:
+            _LATLONALT.pack_into(payload, offset, *_latlonalt(value))
+        else:
+            _VEC.pack_into(payload, offset, *_vector(name, value))
         mask &= ~bits
     _U16.pack_into(payload, _OFF_TYPE_MASK, mask)
 
@@ -269,8 +315,8 @@ def replace_setpoint(
         version=version,
         incompat_flags=frame.incompat_flags & ~IFLAG_SIGNED,
         compat_flags=frame.compat_flags,
-        crc_extra=_MSG.CRC_EXTRA,
+        crc_extra=cls.CRC_EXTRA,
     )
     if frame.signed:
-        out = sign_frame(out, signing_key, frame.link_id, frame.timestamp, _MSG.CRC_EXTRA)
+        out = sign_frame(out, signing_key, frame.link_id, frame.timestamp, cls.CRC_EXTRA)
     return out

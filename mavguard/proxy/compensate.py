@@ -8,6 +8,12 @@ the correction of the last telemetry sample, it never waits for a new one) and
 re-packs the frame (``protocol.replace_setpoint``: same sysid / compid / seq, new
 CRC, every other byte kept).
 
+Every setpoint form the guard reads (``autopilot.interpret``) is rewritten in the form
+the GCS used (``autopilot.Placement``): a SET_POSITION_TARGET_GLOBAL_INT as GLOBAL_INT
+with lat_int / lon_int / alt moved, an offset or body frame setpoint in its frame
+relative to the pose it was read with, so the vehicle's own conversion lands on the
+corrected local point.
+
 What the vehicle receives while compensating:
 
 * ``delivery = "accel"`` (default): position + velocity + acceleration, the
@@ -18,6 +24,10 @@ What the vehicle receives while compensating:
 * ``delivery = "offset"``: the position moved by u_c / kp (Eq. 5: the same
   acceleration demand at the vehicle's position gain), for autopilots that ignore
   acceleration feed-forward; velocity and acceleration as the GCS sent them.
+* A global setpoint with a position always gets the offset (lat / lon / alt shifted,
+  the GCS's type_mask kept): ArduPilot drops the acceleration of a GLOBAL_INT position
+  (``set_pos_vel_NEU_m``) and a goto (position alone, ``set_destination``) would change
+  sub-mode if given a velocity.
 
 Fail-open (forwarded unchanged, the detect stage and the alerts are told): the
 stages are stalled or the queue overflowed; the frame is signed and the guard has no
@@ -32,8 +42,12 @@ from pymavlink.dialects.v20 import ardupilotmega as _dialect
 from mavguard.protocol.errors import ProtocolError, RemoteProtocolError, SigningKeyRequired
 from mavguard.protocol.frames import parse_frame
 from mavguard.protocol.messages import decode
-from mavguard.protocol.setpoint import ACCELERATION_IGNORE, FORCE_SET, POSITION_IGNORE, VELOCITY_IGNORE, replace_setpoint
+from mavguard.estimation.model import Reference
+from mavguard.protocol.messages import SetPositionTargetLocalNed
+from mavguard.protocol.setpoint import (ACCELERATION_IGNORE, FORCE_SET, POSITION_IGNORE, VELOCITY_IGNORE,
+                                        replace_setpoint)
 
+from .autopilot import LOCAL_PLACEMENT
 from .detect import Estimators
 from .guard import VEHICLE
 
@@ -85,7 +99,8 @@ class CompensateStage:
             return None
         frame = sp.frame
         try:
-            ref, _ = sp.interpretation(v.autopilot)
+            it = sp.interpreted(v.autopilot, g.context(v, now))
+            ref = it.ref
             if ref is None:
                 return None
             fwd = est.engine.forward(ref, v.clock.now(now))
@@ -94,8 +109,7 @@ class CompensateStage:
             if frame.signed and self.key is None:
                 self._refuse(v, "setpoints are signed and the guard has no --signing-key")
                 return None
-            new = replace_setpoint(frame, position=fwd.position, velocity=fwd.velocity,
-                                   acceleration=fwd.acceleration, signing_key=self.key)
+            new = _rewrite(frame, it.placement, ref, _in_form(it.placement, ref, fwd, est.engine), self.key)
         except SigningKeyRequired:
             self._refuse(v, "setpoints are signed and the guard has no --signing-key")
             return None
@@ -136,6 +150,10 @@ class CompensateStage:
         fwd = est.engine.forward(ref, out.t)
         if fwd is ref:
             return
+        it = gsp.interpreted(v.autopilot)
+        if it.placement is not None and it.placement is not LOCAL_PLACEMENT:
+            self._refresh_in_form(v, sp, it.placement, ref, _in_form(it.placement, ref, fwd, est.engine))
+            return
         mask = sp.type_mask
         p = v_ = a = None
         if fwd.position is not None:
@@ -163,3 +181,80 @@ class CompensateStage:
 
         if self.guard.send(VEHICLE, msg, sent=report) is not None:
             self.refreshes += 1
+
+    def _refresh_in_form(self, v, sp, placement, ref, fwd) -> None:
+        """The refresh of a global, offset or body frame setpoint: the GCS's message with the
+        corrected fields in its own frame (the pose and origin it was read with).  The
+        engine is told the local reference it carries (``Guard.guard_setpoint`` with its
+        SET_POSITION_TARGET_LOCAL_NED equivalent), which is what the vehicle flies."""
+        mask, pos, vel, acc = _fields(placement, ref, fwd, sp.type_mask)
+        xyz = pos if pos is not None else ((sp.lat_int, sp.lon_int, sp.alt) if placement.is_global
+                                           else (sp.x, sp.y, sp.z))
+        vel = vel if vel is not None else (sp.vx, sp.vy, sp.vz)
+        acc = acc if acc is not None else (sp.afx, sp.afy, sp.afz)
+        if placement.is_global:
+            lat, lon, alt = xyz
+            msg = _dialect.MAVLink_set_position_target_global_int_message(
+                sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
+                int(lat), int(lon), float(alt), *vel, *acc, sp.yaw, sp.yaw_rate)
+        else:
+            msg = _dialect.MAVLink_set_position_target_local_ned_message(
+                sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
+                *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
+        p, vv, a = fwd.position, fwd.velocity, fwd.acceleration
+        nan = float("nan")
+        local_mask = ((0 if p is not None else POSITION_IGNORE) | (0 if vv is not None else VELOCITY_IGNORE)
+                      | (0 if a is not None else ACCELERATION_IGNORE) | (sp.type_mask & 0xC00))
+
+        def vec(x):
+            return (nan, nan, nan) if x is None else tuple(float(c) for c in x)
+
+        equivalent = SetPositionTargetLocalNed(sp.time_boot_ms, *vec(p), *vec(vv), *vec(a), sp.yaw, sp.yaw_rate,
+                                               local_mask, sp.target_system, sp.target_component, 1)
+
+        def report(wall: float, data: bytes) -> None:
+            self.guard.guard_setpoint(v, equivalent, wall)
+
+        if self.guard.send(VEHICLE, msg, sent=report) is not None:
+            self.refreshes += 1
+
+
+def _in_form(placement, ref: Reference, fwd: Reference, engine) -> Reference:
+    """``fwd`` as it can be delivered in the GCS's form: a global position takes the
+    correction as a position offset (the acceleration engine.forward put in, over kp)."""
+    if placement is None or not placement.is_global or ref.position is None or fwd.position is None:
+        return fwd
+    if fwd.acceleration is None or ref.acceleration is fwd.acceleration:
+        return fwd
+    model = getattr(engine, "model", None)
+    kp = getattr(model, "kp", None)
+    if kp is None:
+        return fwd
+    da = fwd.acceleration - ref.a()
+    return Reference.trusted(fwd.position + da / kp, ref.velocity, ref.acceleration, fwd.yaw)
+
+
+def _fields(placement, ref: Reference, fwd: Reference, mask: int):
+    """(type_mask, position, velocity, acceleration) on the wire for ``fwd``: the groups
+    ``fwd`` carries in the placement's frame, the type_mask with their bits cleared."""
+    pos = vel = acc = None
+    if fwd.position is not None:
+        pos, mask = placement.position_to_wire(fwd.position), mask & ~POSITION_IGNORE
+    if fwd.velocity is not None:
+        vel, mask = placement.vector_to_wire(fwd.velocity), mask & ~VELOCITY_IGNORE
+    if fwd.acceleration is not None:
+        acc, mask = placement.vector_to_wire(fwd.acceleration), mask & ~(ACCELERATION_IGNORE | FORCE_SET)
+    return mask, pos, vel, acc
+
+
+def _rewrite(frame, placement, ref: Reference, fwd: Reference, key) -> bytes:
+    """The GCS's frame carrying ``fwd`` in its own form (``replace_setpoint``)."""
+    if placement is None or placement is LOCAL_PLACEMENT:
+        return replace_setpoint(frame, position=fwd.position, velocity=fwd.velocity,
+                                acceleration=fwd.acceleration, signing_key=key)
+    _, pos, vel, acc = _fields(placement, ref, fwd, 0)
+    if placement.is_global:
+        lat, lon, alt = pos if pos is not None else (None, None, None)
+        return replace_setpoint(frame, position=None if pos is None else (lat, lon, alt), velocity=vel,
+                                acceleration=acc, signing_key=key)
+    return replace_setpoint(frame, position=pos, velocity=vel, acceleration=acc, signing_key=key)

@@ -6,8 +6,11 @@ and interpreted once, by whoever needs it first (the compensate stage on the hot
 path when it rewrites, else the guard), and every stage reads the same record.
 
 * ``GcsDatagram``: one datagram from the GCS -- its items (for the recorder), and a
-  ``Setpoint`` for each SET_POSITION_TARGET_LOCAL_NED frame in it, carrying what was
-  sent in its place when the compensate stage rewrote it.
+  ``Setpoint`` for each SET_POSITION_TARGET_LOCAL_NED or SET_POSITION_TARGET_GLOBAL_INT
+  frame in it (``SETPOINT_IDS``), carrying what was sent in its place when the
+  compensate stage rewrote it.  Offset, body and global forms are interpreted with the
+  vehicle's pose and origin at arrival (``autopilot.SetpointContext``), given by the
+  first to interpret it and kept with it (``ctx``).
 * ``VehicleDatagram``: one datagram from the vehicle -- its items, and ``telemetry``:
   the decoded frames of the ids the guard reads (``Guard.VEHICLE_INTEREST``), which
   the guard fills from the items live and the reader fills directly in a replay.
@@ -21,14 +24,18 @@ from typing import Optional
 
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.frames import Frame, split
+from mavguard.protocol.globalpos import SetPositionTargetGlobalInt, decode_global
 from mavguard.protocol.messages import SetPositionTargetLocalNed, decode
 
-from .autopilot import interpret_setpoint
+from .autopilot import Interpretation, interpret
 
 __all__ = ["Setpoint", "GcsDatagram", "VehicleDatagram", "Telemetry", "GuardSetpoint", "MSG_SETPOINT",
-           "gcs_datagram", "vehicle_datagram"]
+           "MSG_SETPOINT_GLOBAL", "SETPOINT_IDS", "gcs_datagram", "vehicle_datagram"]
 
 MSG_SETPOINT = SetPositionTargetLocalNed.MSG_ID
+MSG_SETPOINT_GLOBAL = SetPositionTargetGlobalInt.MSG_ID
+#: the setpoint messages the guard reads from the GCS
+SETPOINT_IDS = frozenset((MSG_SETPOINT, MSG_SETPOINT_GLOBAL))
 _UNSET = object()
 
 
@@ -39,13 +46,14 @@ class Setpoint:
     the GCS signed it.  ``message()`` is None when the frame does not decode.  A reader
     that decoded them already passes ``msg`` (and ``sent``)."""
 
-    __slots__ = ("frame", "signed", "new", "_msg", "_sent", "_interp", "_sent_interp")
+    __slots__ = ("frame", "signed", "new", "ctx", "_msg", "_sent", "_interp", "_sent_interp")
 
     def __init__(self, frame: Optional[Frame], msg=_UNSET, signed: Optional[bool] = None,
                  new: Optional[bytes] = None, sent=_UNSET):
         self.frame = frame  # None where the source keeps no frames (a replay): then msg is given
         self.signed = frame.signed if signed is None else signed
         self.new = new
+        self.ctx = None  # autopilot.SetpointContext: the vehicle at arrival (relative and global forms)
         self._msg = msg
         self._sent = sent
         self._interp = None
@@ -55,7 +63,7 @@ class Setpoint:
         m = self._msg
         if m is _UNSET:
             try:
-                m = decode(self.frame)
+                m = _decode(self.frame)
             except ProtocolError:
                 m = None
             self._msg = m
@@ -69,31 +77,46 @@ class Setpoint:
             s = self.message()
             if self.new is not None:
                 try:
-                    s = decode(Frame(self.new, 0, len(self.new), MSG_SETPOINT, self.frame.crc_status))
+                    s = _decode(Frame(self.new, 0, len(self.new), self.frame.msgid, self.frame.crc_status))
                 except ProtocolError:
                     pass
             self._sent = s
         return s
 
-    def interpretation(self, autopilot: Optional[int]) -> tuple:
-        """``interpret_setpoint`` of the GCS's message for this autopilot: (Reference or None, why)."""
+    def interpreted(self, autopilot: Optional[int], ctx=None):
+        """``autopilot.interpret`` of the GCS's message (an ``Interpretation``), made once:
+        the first caller's ``ctx`` (the vehicle at arrival) is the one kept."""
+        if ctx is not None and self.ctx is None:
+            self.ctx = ctx
         it = self._interp
         if it is None or it[0] != autopilot:
-            it = self._interp = (autopilot, _interpret(self.message(), autopilot))
+            it = self._interp = (autopilot, _interpret(self.message(), autopilot, self.ctx))
         return it[1]
 
-    def sent_interpretation(self, autopilot: Optional[int]) -> tuple:
-        """The same for what the vehicle was sent (the GCS's when not rewritten)."""
+    def interpretation(self, autopilot: Optional[int], ctx=None) -> tuple:
+        """``interpret_setpoint`` of the GCS's message for this autopilot: (Reference or None, why)."""
+        it = self.interpreted(autopilot, ctx)
+        return it.ref, it.why
+
+    def sent_interpretation(self, autopilot: Optional[int], ctx=None) -> tuple:
+        """The same for what the vehicle was sent (the GCS's when not rewritten), in the
+        same context: a rewrite keeps the GCS's frame and anchor."""
         if self.new is None:
-            return self.interpretation(autopilot)
+            return self.interpretation(autopilot, ctx)
+        if ctx is not None and self.ctx is None:
+            self.ctx = ctx
         it = self._sent_interp
         if it is None or it[0] != autopilot:
-            it = self._sent_interp = (autopilot, _interpret(self.sent(), autopilot))
-        return it[1]
+            it = self._sent_interp = (autopilot, _interpret(self.sent(), autopilot, self.ctx))
+        return it[1].ref, it[1].why
 
 
-def _interpret(msg, autopilot: Optional[int]) -> tuple:
-    return (None, "undecodable") if msg is None else interpret_setpoint(msg, autopilot)
+def _decode(frame: Frame):
+    return decode_global(frame) if frame.msgid == MSG_SETPOINT_GLOBAL else decode(frame)
+
+
+def _interpret(msg, autopilot: Optional[int], ctx=None) -> Interpretation:
+    return Interpretation(None, "undecodable") if msg is None else interpret(msg, autopilot, ctx)
 
 
 class GcsDatagram:
@@ -145,7 +168,7 @@ def gcs_datagram(data: bytes, wall: float, t_ns: int, replaced: Optional[dict] =
     items = split(data)
     sps = []
     for i, it in enumerate(items):
-        if type(it) is Frame and it.msgid == MSG_SETPOINT:
+        if type(it) is Frame and it.msgid in SETPOINT_IDS:
             sps.append(Setpoint(it, new=None if replaced is None else replaced.get(i)))
     return GcsDatagram(wall, t_ns, items, sps)
 

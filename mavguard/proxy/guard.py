@@ -52,13 +52,15 @@ from typing import Callable, Optional
 from mavguard.protocol.build import encode_message
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.frames import Frame
+from mavguard.protocol.globalpos import GLOBAL_DECODERS, GlobalPositionInt, GpsGlobalOrigin, HomePosition, decode_global
 from mavguard.protocol.messages import Attitude, CommandAck, Heartbeat, LocalPositionNed, ParamValue, decode
 from mavguard.protocol.signing import Signer, Verdict, Verifier
 
-from .autopilot import AUTOPILOT_INVALID, MAV_TYPE_GCS
+from .autopilot import AUTOPILOT_INVALID, MAV_TYPE_GCS, SetpointContext, reference_holds
 from .clock import now as clock_now
 from .clock import us_of
 from .events import GcsDatagram, GuardSetpoint, Telemetry, VehicleDatagram
+from .geodesy import VehicleGeo
 from .vehicle import AttitudeSample, VehicleState
 
 __all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST"]
@@ -72,8 +74,10 @@ MSG_ATTITUDE = Attitude.MSG_ID
 MSG_LPN = LocalPositionNed.MSG_ID
 MSG_ACK = CommandAck.MSG_ID
 MSG_PARAM_VALUE = ParamValue.MSG_ID
+#: the vehicle's geodetic anchors, for global and relative setpoints (``geodesy.VehicleGeo``)
+GEO_IDS = frozenset((GlobalPositionInt.MSG_ID, GpsGlobalOrigin.MSG_ID, HomePosition.MSG_ID))
 #: message ids from the vehicle that the stages need even without recording
-VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
+VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE)) | GEO_IDS
 # Commands after whose acceptance the vehicle may no longer track setpoints (it lands,
 # returns, takes off, changes mode, starts a mission, disarms): the estimator pauses until
 # the next HEARTBEAT shows the mode, instead of reading up to 1 s of a landing as an attack.
@@ -168,6 +172,9 @@ class Guard:
         self._in_batch = False
         self._after: list = []
         self._stage_error_logged: set = set()
+        #: sysid -> the vehicle's geodetic anchors and newest local position (what only the guard writes)
+        self.geo: dict[int, VehicleGeo] = {}
+        self._holds: dict[int, bool] = {}  # sysid -> the reference in force holds without a stream
 
     # -- the loop's side -------------------------------------------------------------
     def connect(self, wake: Callable[[], None], link_stats: Callable[[], dict]) -> None:
@@ -300,6 +307,14 @@ class Guard:
             self.dispatch("vehicle_created", v)
             self.vehicles[sysid] = v
         return v
+
+    def context(self, v: VehicleState, wall: float) -> SetpointContext:
+        """``v`` as a setpoint arriving at ``wall`` finds it: its anchors, the vehicle time,
+        its attitude (``autopilot.interpret`` reads the pose only for relative frames)."""
+        geo = self.geo.get(v.sysid)
+        if geo is None:
+            geo = self.geo[v.sysid] = VehicleGeo()
+        return SetpointContext(geo, v.clock.now(wall), v.attitude)
 
     def target(self, target_system: int) -> Optional[VehicleState]:
         """The vehicle a GCS message addresses (0: broadcast, meaningful with one vehicle)."""
@@ -464,7 +479,9 @@ class Guard:
             wall = dg.wall
             v.setpoints += 1
             v.sp_signed = sp.signed
-            ref, why = sp.interpretation(v.autopilot)
+            ref, why = sp.interpretation(v.autopilot, self.context(v, wall))
+            if not why.endswith("(rejected)"):
+                self._holds[v.sysid] = reference_holds(v.autopilot, ref)
             if ref is None:
                 v.setpoints_unusable += 1
                 if v.ref_problem != why:
@@ -489,7 +506,7 @@ class Guard:
             if type(item) is not Frame or item.msgid not in VEHICLE_INTEREST:
                 continue
             try:
-                msg = decode(item)
+                msg = decode_global(item) if item.msgid in GLOBAL_DECODERS else decode(item)
             except ProtocolError:
                 self.counters["decode_errors"] += 1
                 continue
@@ -544,6 +561,9 @@ class Guard:
                 continue  # another component's (a gimbal's ATTITUDE ...)
             if verify and not self._verified(tm.frame, v):
                 continue
+            if mid in GEO_IDS:
+                self._geo_message(v, mid, msg)
+                continue
             t = msg.time_boot_ms / 1000.0
             if mid == MSG_ATTITUDE:
                 v.attitude_rate.add(t)
@@ -571,13 +591,30 @@ class Guard:
             v.clock.update(t, wall)
             if v.ref is not None and v.ref_t is None:
                 v.ref_t = t  # a setpoint that came before the vehicle clock was known
+            geo = self.geo.get(sysid)
+            if geo is None:
+                geo = self.geo[sysid] = VehicleGeo()
+            geo.on_local_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
             if state_hooks:
                 self.dispatch("state", v, msg, wall)
             if sysid in self._waiting:
                 self._dispatch_sample(sysid)  # the previous sample: on what it has
+            # a target the vehicle holds without a stream (an ArduPilot goto) stays fresh
+            ref_t = t if v.ref is not None and self._holds.get(sysid) else v.ref_t
             self._waiting[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,
-                                          v.ref, v.ref_t)
+                                          v.ref, ref_t)
             self._wait_deadline[sysid] = wall + self.opts.attitude_wait
+
+    def _geo_message(self, v: VehicleState, mid: int, msg) -> None:
+        geo = self.geo.get(v.sysid)
+        if geo is None:
+            geo = self.geo[v.sysid] = VehicleGeo()
+        if mid == GlobalPositionInt.MSG_ID:
+            geo.on_global_position(msg)
+        elif mid == GpsGlobalOrigin.MSG_ID:
+            geo.on_origin(msg)
+        else:
+            geo.on_home(msg)
 
     def _reboot(self, v: VehicleState, t: float, last: float) -> None:
         v.reboots += 1
@@ -589,6 +626,9 @@ class Guard:
         v.ref_t = None  # the old stamps are on the old clock
         v.ref = None  # and a rebooted autopilot has forgotten the setpoint: wait for the next
         v.ref_problem = None
+        self._holds.pop(v.sysid, None)
+        if v.sysid in self.geo:
+            self.geo[v.sysid].reset()  # the EKF may take another origin
         self._waiting.pop(v.sysid, None)
         self._wait_deadline.pop(v.sysid, None)
         self.dispatch("reboot", v)

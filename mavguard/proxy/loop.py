@@ -42,7 +42,7 @@ from mavguard.protocol.frames import Frame, join, split
 from mavguard.protocol.messages import LocalPositionNed
 
 from .clock import now as clock_now, now_us, seconds
-from .events import MSG_SETPOINT, GcsDatagram, Setpoint, VehicleDatagram
+from .events import SETPOINT_IDS, GcsDatagram, Setpoint, VehicleDatagram
 from .guard import VEHICLE, VEHICLE_INTEREST, Guard
 
 __all__ = ["Forwarder", "StopFlag", "PIPELINES"]
@@ -163,7 +163,7 @@ class Forwarder:
             for it in items:
                 if type(it) is Frame:
                     n += 1
-                    if it.msgid == MSG_SETPOINT:
+                    if it.msgid in SETPOINT_IDS:
                         sp = Setpoint(it)
                         if transform is not None:
                             sp.new = transform(sp, now)

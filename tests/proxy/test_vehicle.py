@@ -46,10 +46,12 @@ def test_px4_rejects_what_it_rejects(mask, why):
     assert ref is None and why in reason and reason.endswith("(rejected)")
 
 
-def test_relative_frames_make_the_reference_unknown():
+def test_px4_rejects_a_position_in_a_relative_frame():
+    # mavlink_receiver.cpp: LOCAL_OFFSET_NED and BODY_OFFSET_NED unsupported; BODY_NED's
+    # position is ignored, so a position alone is "invalid" (tests/proxy/test_setpoint_forms.py)
     for frame in (7, 8, 9):
         ref, why = interpret_setpoint(sp(3576, frame=frame), AUTOPILOT_PX4)
-        assert ref is None and "MAV_FRAME_LOCAL_NED" in why
+        assert ref is None and why.endswith("(rejected)")
 
 
 def test_non_finite_values_are_rejected():
