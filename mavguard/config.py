@@ -23,6 +23,12 @@ vehicle's value, then the built-in default.
     [design]         the LMI regions used by ``mavguard design``
     [signing]        key_file, state_file, state_interval, unsigned_gcs, link_ids
                      (MAVLink 2 signing of the links, proxy/linksec.py)
+    [link]           gcs_address, gcs_sysid, gcs_compid, others, retrust_after,
+                     vehicle_address, vehicle_sysid, rate_limit, rate_burst (proxy/policy.py)
+    [envelope]       enabled, fence, center, radius, box_min, box_max, min_altitude,
+                     max_altitude, max_speed, max_accel, max_rate (proxy/envelope.py)
+    [filter]         mavlink-router's Allow/Block MsgId/SrcComp/SrcSys In/Out keys for the
+                     vehicle endpoint (proxy/filters.py)
 """
 
 from __future__ import annotations
@@ -160,10 +166,147 @@ class SigningSection:
     link_ids: list = field(default_factory=list)  # GCS signing link ids accepted; empty: any
 
 
+# -- link security: who may command the vehicle, what a setpoint may ask, what passes
+# (proxy/policy.py, envelope.py, filters.py; docs/security.md has each default's reason)
+
+def _num(val, name: str, lo: float = -math.inf, strict: bool = False) -> float:
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) \
+            or (val <= lo if strict else val < lo):
+        rel = ">" if strict else ">="
+        bound = "" if lo == -math.inf else f" {rel} {lo:g}"
+        raise ConfigError(f"{name} must be a finite number{bound}, got {val!r}")
+    return float(val)
+
+
+def _ident(val, name: str) -> int:
+    if isinstance(val, bool) or not isinstance(val, int) or not 0 <= val <= 255:
+        raise ConfigError(f"{name} must be 0 (any) or a MAVLink id 1..255, got {val!r}")
+    return val
+
+
+def _peer_text(val, name: str) -> str:
+    if not isinstance(val, str):
+        raise ConfigError(f"{name} must be \"HOST:PORT\" or \"HOST\" (a string), got {val!r}")
+    if val:
+        host, sep, port = val.rpartition(":")
+        if sep and (not host or not port.isdigit() or not 1 <= int(port) <= 65535):
+            raise ConfigError(f"{name} must be \"HOST:PORT\" (port 1..65535) or \"HOST\", got {val!r}")
+    return val
+
+
+#: what other GCS-side peers get (proxy/policy.py)
+LINK_OTHERS = ("drop", "read-only", "forward")
+
+
+@dataclass
+class LinkSection:
+    """[link]: the trusted GCS and vehicle, what other peers get, the rate limit."""
+
+    gcs_address: str = ""  # "HOST:PORT" or "HOST" (any port of it); "": the first peer
+    gcs_sysid: int = 0  # 0: any; else only this source system is the GCS
+    gcs_compid: int = 0
+    others: str = "drop"  # other GCS-side peers: "drop", "read-only" (telemetry), "forward"
+    retrust_after: float = 10.0  # wall s the trusted GCS must be silent before another takes over; 0 never
+    vehicle_address: str = ""  # "": the udpout target, or the first sender of a listening link
+    vehicle_sysid: int = 0  # 0: any system on the vehicle link
+    rate_limit: float = 0.0  # bytes/s per GCS-side peer towards the vehicle; 0: off
+    rate_burst: float = 0.0  # bytes; 0: one second of rate_limit
+
+    def __post_init__(self):
+        self.gcs_address = _peer_text(self.gcs_address, "link.gcs_address")
+        self.vehicle_address = _peer_text(self.vehicle_address, "link.vehicle_address")
+        self.gcs_sysid = _ident(self.gcs_sysid, "link.gcs_sysid")
+        self.gcs_compid = _ident(self.gcs_compid, "link.gcs_compid")
+        self.vehicle_sysid = _ident(self.vehicle_sysid, "link.vehicle_sysid")
+        if self.others not in LINK_OTHERS:
+            raise ConfigError(f"link.others must be one of {', '.join(LINK_OTHERS)}, got {self.others!r}")
+        self.retrust_after = _num(self.retrust_after, "link.retrust_after", 0.0)
+        self.rate_limit = _num(self.rate_limit, "link.rate_limit", 0.0)
+        self.rate_burst = _num(self.rate_burst, "link.rate_burst", 0.0)
+        if self.rate_burst and not self.rate_limit:
+            raise ConfigError("link.rate_burst needs link.rate_limit")
+        if self.rate_limit and self.rate_burst and self.rate_burst < 280:
+            raise ConfigError("link.rate_burst must hold one MAVLink 2 frame (280 bytes) at least")
+
+
+@dataclass
+class EnvelopeSection:
+    """[envelope]: what a setpoint may ask of the vehicle (local NED metres around the
+    local origin; altitude = -z)."""
+
+    enabled: bool = True
+    fence: str = "cylinder"  # "cylinder" (center, radius), "box" (box_min, box_max) or "none"
+    center: list = field(default_factory=lambda: [0.0, 0.0])  # x, y [m]
+    radius: float = 10000.0  # [m]
+    box_min: list = field(default_factory=lambda: [-10000.0, -10000.0])  # x, y [m]
+    box_max: list = field(default_factory=lambda: [10000.0, 10000.0])
+    min_altitude: float = -200.0  # [m] above the local origin (z <= 200)
+    max_altitude: float = 10000.0  # [m]
+    max_speed: float = 100.0  # norm of a velocity feed-forward [m/s]
+    max_accel: float = 100.0  # norm of an acceleration feed-forward [m/s^2]
+    max_rate: float = 20.0  # |yaw_rate| [rad/s]
+
+    def __post_init__(self):
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"envelope.enabled must be true or false, got {self.enabled!r}")
+        if self.fence not in ("cylinder", "box", "none"):
+            raise ConfigError(f"envelope.fence must be cylinder, box or none, got {self.fence!r}")
+        self.center = _vec(self.center, 2, "envelope.center")
+        self.box_min = _vec(self.box_min, 2, "envelope.box_min")
+        self.box_max = _vec(self.box_max, 2, "envelope.box_max")
+        if any(lo >= hi for lo, hi in zip(self.box_min, self.box_max)):
+            raise ConfigError("envelope.box_min must be below envelope.box_max on both axes")
+        self.radius = _num(self.radius, "envelope.radius", 0.0, strict=True)
+        self.min_altitude = _num(self.min_altitude, "envelope.min_altitude")
+        self.max_altitude = _num(self.max_altitude, "envelope.max_altitude")
+        if not self.min_altitude < self.max_altitude:
+            raise ConfigError("envelope.min_altitude must be below envelope.max_altitude")
+        for k in ("max_speed", "max_accel", "max_rate"):
+            setattr(self, k, _num(getattr(self, k), f"envelope.{k}", 0.0, strict=True))
+
+
+def _id_list(val, name: str, hi: int) -> list:
+    if isinstance(val, str):  # mavlink-router's form: "0,4,76"
+        parts = [p.strip() for p in val.split(",") if p.strip()]
+        try:
+            val = [int(p) for p in parts]
+        except ValueError:
+            raise ConfigError(f"filter.{name} must be integers (a list or \"1,2,3\"), got {val!r}") from None
+    if not isinstance(val, list) or any(isinstance(x, bool) or not isinstance(x, int) or not 0 <= x <= hi
+                                        for x in val):
+        raise ConfigError(f"filter.{name} must be a list of integers 0..{hi}, got {val!r}")
+    return sorted(set(val))
+
+
+@dataclass
+class FilterSection:
+    """[filter]: mavlink-router's message filters for the vehicle endpoint: ...Out
+    towards the vehicle, ...In from it (proxy/filters.py)."""
+
+    AllowMsgIdOut: list = field(default_factory=list)
+    BlockMsgIdOut: list = field(default_factory=list)
+    AllowSrcCompOut: list = field(default_factory=list)
+    BlockSrcCompOut: list = field(default_factory=list)
+    AllowSrcSysOut: list = field(default_factory=list)
+    BlockSrcSysOut: list = field(default_factory=list)
+    AllowMsgIdIn: list = field(default_factory=list)
+    BlockMsgIdIn: list = field(default_factory=list)
+    AllowSrcCompIn: list = field(default_factory=list)
+    BlockSrcCompIn: list = field(default_factory=list)
+    AllowSrcSysIn: list = field(default_factory=list)
+    BlockSrcSysIn: list = field(default_factory=list)
+
+    def __post_init__(self):
+        for f in fields(self):
+            hi = 0xFFFFFF if "MsgId" in f.name else 255
+            setattr(self, f.name, _id_list(getattr(self, f.name), f.name, hi))
+
+
 SECTIONS = {"vehicle": VehicleSection, "disturbance": DisturbanceSection,
             "telemetry": TelemetrySection, "detector": DetectorConfig,
             "estimator": EstimatorSection, "compensation": CompensationSection,
-            "design": DesignSection, "signing": SigningSection}
+            "design": DesignSection, "signing": SigningSection,
+            "link": LinkSection, "envelope": EnvelopeSection, "filter": FilterSection}
 
 
 def _section(cls, table: dict, name: str):
@@ -193,6 +336,9 @@ class GuardConfig:
     compensation: CompensationSection = field(default_factory=CompensationSection)
     design: DesignSection = field(default_factory=DesignSection)
     signing: SigningSection = field(default_factory=SigningSection)
+    link: LinkSection = field(default_factory=LinkSection)
+    envelope: EnvelopeSection = field(default_factory=EnvelopeSection)
+    filter: FilterSection = field(default_factory=FilterSection)
     source: Optional[str] = None
     #: the keys the user set ("section.key"): they override what the vehicle reports
     explicit: frozenset = frozenset()
