@@ -146,6 +146,9 @@ class Guard:
         self._hooks = {h: [getattr(s, h) for s in self.stages if hasattr(s, h)] for h in HOOKS}
         #: ``fn(v, reason) -> bool`` (newly failed open) of the stages that keep fail-open state
         self.on_fail_open: list = []
+        #: ``fn(direction, msg) -> msg | None`` run on every message the guard originates, before
+        #: it is encoded (the envelope clips the guard's own setpoints; None: not sent)
+        self.outgoing: list = []
         for s in self.stages:
             if hasattr(s, "attach"):
                 s.attach(self)
@@ -249,6 +252,10 @@ class Guard:
         guard's clock, recorded with that stamp and ``sent(stamp, frame)`` is called, so the
         recording keeps the send order and a replay reads the time the stages used.
         """
+        for fn in self.outgoing:
+            msg = fn(direction, msg)
+            if msg is None:
+                return None
         o = self.opts
         sys_ = o.sysid if direction == VEHICLE or sysid is None else sysid
         signer = self.signer_vehicle if direction == VEHICLE else self.signer_gcs
