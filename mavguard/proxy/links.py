@@ -787,7 +787,7 @@ def is_local(t: Transport) -> bool:
         else:
             host = t.local_address[0]
         return ipaddress.ip_address(host).is_loopback
-    except (ValueError, IndexError, OSError):
+    except (ValueError, IndexError, OSError, AttributeError):  # AttributeError: a stand-in link
         return False
 
 
