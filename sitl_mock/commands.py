@@ -13,13 +13,16 @@ from __future__ import annotations
 import math
 from typing import Optional
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as M
 
+from .arducopter import guided_submode
 from .codec import text_field
 from .dynamics import Setpoint
 from .faces import ArduPilotFace, Px4Face
 from .mavconst import (ACC_BITS, FORCE_BIT, FRAME_BODY_NED, FRAME_BODY_OFFSET_NED, FRAME_LOCAL_NED, LOCAL_FRAMES,
                        POS_BITS, VEL_BITS, YAW_BIT)
+from .location import ardupilot_vector_from_origin_ne, check_latlng, px4_project
 from .params import Param
 from .ramp import Ramp
 from .telemetry import STREAMABLE
@@ -29,6 +32,16 @@ FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force (disarm in fli
 SANE_POSITION = 1.0e5  # m
 SANE_VELOCITY = 100.0  # m/s
 SANE_ACCEL = 100.0  # m/s^2
+MSG_SETPOINT_GLOBAL = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT  # 86
+
+
+def _dcm(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """Body to NED (ZYX Euler angles): PX4's Dcmf of the attitude quaternion."""
+    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
+                              math.cos(yaw), math.sin(yaw))
+    return np.array(((cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy),
+                     (cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy),
+                     (-sp, sr * cp, cr * cp)))
 
 
 class Commands:
@@ -45,7 +58,7 @@ class Commands:
         mid = m.get_msgId()
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             return
-        if mid == M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+        if mid in (M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, MSG_SETPOINT_GLOBAL):
             return self._on_setpoint(m)
         if mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
             if not self._for_us(m.target_system, m.target_component):
@@ -112,20 +125,30 @@ class Commands:
 
     # setpoints --------------------------------------------------------------------------
     def _on_setpoint(self, m) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED and SET_POSITION_TARGET_GLOBAL_INT, with each face's
+        rules (``_parse_setpoint``).  Neither autopilot answers a setpoint with a COMMAND_ACK;
+        PX4 says why it dropped one in a STATUSTEXT (mavlink_log_critical), ArduPilot says
+        nothing and stops (``copter.mode_guided.init(true)``) or, for a goto whose altitude
+        it cannot resolve, keeps the target it had."""
         if not self._for_us(m.target_system, m.target_component):
             self.counters["not_for_us"] += 1
             return
-        sp, kind, reason = self._parse_setpoint(m)
         is_ap = isinstance(self.face, ArduPilotFace)
         in_ext = self.face.behaviour(self.mode) == "external"
-        if is_ap and not in_ext:
-            accepted, reason = False, reason or "not in GUIDED"
+        if is_ap and not in_ext:  # GCS_Mavlink.cpp: "exit if vehicle is not in Guided mode"
+            sp, kind, reason, outcome = None, "", "not in GUIDED", "ignored"
+        else:
+            sp, kind, reason, outcome = self._parse_setpoint(m)
+        if outcome == "ignored":
+            accepted = False
             self.counters["setpoints_ignored"] += 1
         elif sp is None:
             accepted = False
             self.counters["setpoints_rejected"] += 1
-            if is_ap:
+            if outcome == "stop":
                 self._guided_stop(reason)  # ArduCopter: "input is not valid so stop"
+            elif outcome.startswith("text:"):
+                self.statustext(outcome[5:], M.MAV_SEVERITY_CRITICAL)
         else:
             accepted = True
             self.counters["setpoints"] += 1
@@ -137,74 +160,175 @@ class Commands:
         log = self.config.setpoint_log
         if log is not None:
             rec = {"t": round(self.t, 6), "sysid": m.get_srcSystem(), "compid": m.get_srcComponent(),
-                   "seq": m.get_seq(), "time_boot_ms": m.time_boot_ms, "frame": m.coordinate_frame,
-                   "type_mask": m.type_mask, "accepted": accepted, "mode": self.mode}
-            for name in ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw"):
+                   "seq": m.get_seq(), "msg": m.get_type(), "time_boot_ms": m.time_boot_ms,
+                   "frame": m.coordinate_frame, "type_mask": m.type_mask, "accepted": accepted, "mode": self.mode}
+            names = ("lat_int", "lon_int", "alt") if m.get_msgId() == MSG_SETPOINT_GLOBAL else ("x", "y", "z")
+            for name in names + ("vx", "vy", "vz", "afx", "afy", "afz", "yaw"):
                 rec[name] = getattr(m, name)
+            if sp is not None and sp.position is not None:
+                rec["local_position"] = [round(c, 6) for c in sp.position]
             if reason:
                 rec["reason"] = reason
             log(rec)
 
-    def _parse_setpoint(self, m) -> tuple[Optional[Setpoint], str, str]:
-        """SET_POSITION_TARGET_LOCAL_NED -> (Setpoint in local NED, kind, reject reason)."""
+    def origin_latlon(self) -> tuple[int, int, int]:
+        """The local frame's origin (GPS_GLOBAL_ORIGIN): lat, lon 1e-7 deg, alt AMSL mm.
+        The mock's telemetry puts local (0, 0, home z) at the configured home lat / lon."""
+        c = self.config
+        return (int(round(c.home_lat * 1e7)), int(round(c.home_lon * 1e7)),
+                int(round((c.home_alt + self.home[2]) * 1000)))
+
+    def _parse_setpoint(self, m) -> tuple[Optional[Setpoint], str, str, str]:
+        """-> (Setpoint in local NED, kind, reason, outcome).  outcome: "ok"; "stop"
+        (ArduPilot's init(true)); "keep" (the previous setpoint stays); "text:..." (PX4:
+        dropped with that critical STATUSTEXT)."""
         mask = m.type_mask
         frame = m.coordinate_frame
+        is_global = m.get_msgId() == MSG_SETPOINT_GLOBAL
         is_ap = isinstance(self.face, ArduPilotFace)
-        if frame not in LOCAL_FRAMES:
-            return None, "", f"unsupported frame {frame}"
+        acc_on = not mask & ACC_BITS if is_ap else (mask & ACC_BITS == 0)
+        if is_ap:
+            return self._parse_ardupilot(m, mask, frame, is_global)
+        return self._parse_px4(m, mask, frame, is_global, acc_on)
 
-        def group(bits):
-            b = mask & bits
-            if b == 0:
-                return True
-            if b == bits or is_ap:  # ArduPilot ignores a group if any of its bits is set
-                return False
-            return None  # PX4: per-axis masks are not modelled
-
-        pos_on, vel_on, acc_on = group(POS_BITS), group(VEL_BITS), group(ACC_BITS)
-        if None in (pos_on, vel_on, acc_on):
-            return None, "", "per-axis type_mask not supported"
-        if acc_on and mask & FORCE_BIT:
-            return None, "", "force setpoints not supported"
-        if not (pos_on or vel_on or acc_on):
-            return None, "", "no field present"
-        if is_ap and pos_on and acc_on and not vel_on:
-            return None, "", "position+acceleration without velocity"
-        pos = (m.x, m.y, m.z) if pos_on else None
-        vel = (m.vx, m.vy, m.vz) if vel_on else None
-        acc = (m.afx, m.afy, m.afz) if acc_on else None
-        for vec, limit in ((pos, SANE_POSITION), (vel, SANE_VELOCITY), (acc, SANE_ACCEL)):
-            if vec is not None and not all(math.isfinite(c) for c in vec):
-                return None, "", "non-finite value"
-            if vec is not None and max(abs(c) for c in vec) > limit:
-                return None, "", "value out of range"
+    def _parse_ardupilot(self, m, mask: int, frame: int, is_global: bool):
+        """ArduCopter/GCS_Mavlink.cpp handle_message_set_position_target_local_ned / _global_int;
+        the type_mask rule is arducopter.guided_submode."""
+        pos_on, vel_on, acc_on = (not mask & POS_BITS), (not mask & VEL_BITS), (not mask & ACC_BITS)
+        if mask & FORCE_BIT and acc_on:
+            return None, "", "force inputs are not supported", "stop"
+        if not is_global and frame not in LOCAL_FRAMES:
+            return None, "", f"unsupported frame {frame}", "stop"
+        sub = guided_submode(mask)
+        if sub is None:
+            return None, "", f"type_mask {mask:#x}: no GUIDED sub-mode", "stop"
         yaw_now = self.yaw
-        body = frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
-        if body:
-            c, s = math.cos(yaw_now), math.sin(yaw_now)
+        body = not is_global and frame in (FRAME_BODY_NED, FRAME_BODY_OFFSET_NED)
+        c, s_ = math.cos(yaw_now), math.sin(yaw_now)
 
-            def rot(vec):
-                return (c * vec[0] - s * vec[1], s * vec[0] + c * vec[1], vec[2])
+        def rot(vec):  # copter.rotate_body_frame_to_NE
+            return None if vec is None else (c * vec[0] - s_ * vec[1], s_ * vec[0] + c * vec[1], vec[2])
 
-            pos = rot(pos) if pos is not None else None
-            vel = rot(vel) if vel is not None else None
-            acc = rot(acc) if acc is not None else None
-        if pos is not None and frame != FRAME_LOCAL_NED:
-            p = self.plant.state.position
-            pos = (p[0] + pos[0], p[1] + pos[1], p[2] + pos[2])
+        pos = vel = acc = None
+        if pos_on:
+            if is_global:
+                pos, why = self._global_to_local_ap(m, frame, sub)
+                if pos is None:
+                    return None, "", why, "keep" if why.startswith("terrain") and sub == "Pos" else "stop"
+            else:
+                pos = (m.x, m.y, m.z)
+                if body:
+                    pos = rot(pos)
+                if frame != FRAME_LOCAL_NED:
+                    p = self.plant.state.position
+                    pos = (p[0] + pos[0], p[1] + pos[1], p[2] + pos[2])
+        if vel_on:
+            vel = (m.vx, m.vy, m.vz)
+            vel = rot(vel) if body else vel
+        if acc_on:
+            acc = (m.afx, m.afy, m.afz)
+            acc = rot(acc) if body else acc
+        if is_global and sub == "PosVelAccel":
+            acc = None  # set_pos_vel_NEU_m: a GLOBAL_INT position + velocity drops the acceleration
+        if sub == "Pos":
+            vel = acc = None
         yaw = None
-        if not mask & YAW_BIT and math.isfinite(m.yaw):
+        if not m.type_mask & YAW_BIT and math.isfinite(m.yaw):
             yaw = yaw_now + m.yaw if body else m.yaw
         else:
             yaw = self.hold_yaw if self.hold_yaw is not None else yaw_now
+        return self._checked(pos, vel, acc, yaw, "stop")
+
+    def _global_to_local_ap(self, m, frame: int, sub: str):
+        """Location from the message (GCS_Mavlink.cpp), then get_vector_from_origin_NEU."""
+        if not check_latlng(m.lat_int, m.lon_int):
+            return None, "latitude / longitude out of range"
+        if frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+            above_home = False
+        elif frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            above_home = True
+        elif frame in (M.MAV_FRAME_GLOBAL_TERRAIN_ALT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
+            # posvel: "posvel controller does not support alt-above-terrain"; a goto needs
+            # terrain data, which the mock has none of: set_destination fails, target kept
+            return None, "terrain altitude: no terrain data" if sub == "Pos" else "posvel above terrain"
+        else:
+            return None, f"unknown coordinate frame {frame}"
+        o_lat, o_lng, o_alt_mm = self.origin_latlon()
+        alt_cm = int(np.float32(m.alt) * np.float32(100.0))  # int32_t(packet.alt*100)
+        if above_home:
+            alt_cm += int(round(self.config.home_alt * 100))  # + home.alt
+        alt_above_origin_cm = alt_cm - int(round(o_alt_mm / 10))
+        n, e = ardupilot_vector_from_origin_ne(o_lat, o_lng, m.lat_int, m.lon_int)
+        return (n, e, -alt_above_origin_cm * 0.01), ""
+
+    def _parse_px4(self, m, mask: int, frame: int, is_global: bool, acc_on: bool):
+        """PX4 mavlink_receiver.cpp handle_message_set_position_target_local_ned / _global_int.
+        Per-axis masks (PX4 passes single NaN axes on) are not modelled: rejected."""
+        name = "SET_POSITION_TARGET_GLOBAL_INT" if is_global else "SET_POSITION_TARGET_LOCAL_NED"
+
+        def group(bits):
+            b = mask & bits
+            return True if b == 0 else (False if b == bits else None)
+
+        pos_on, vel_on = group(POS_BITS), group(VEL_BITS)
+        acc_on = group(ACC_BITS)
+        if is_global and pos_on is None:
+            pos_on = False  # any position bit: x, y, z all NaN
+        if None in (pos_on, vel_on, acc_on):
+            return None, "", "per-axis type_mask not supported", "keep"
+        pos = vel = acc = None
+        R = None
+        if not is_global:
+            if frame == FRAME_BODY_NED:
+                pos_on = False  # position NaN; velocity and acceleration rotated by the attitude
+                R = _dcm(*self.plant.state.attitude)
+            elif frame != FRAME_LOCAL_NED:
+                return None, "", f"frame {frame} unsupported", f"text:{name} coordinate frame {frame} unsupported"
+            if pos_on:
+                pos = (m.x, m.y, m.z)
+        elif pos_on:
+            o_lat, o_lng, o_alt_mm = self.origin_latlon()
+            ref_alt = o_alt_mm / 1000.0
+            x, y = px4_project(o_lat * 1e-7, o_lng * 1e-7, m.lat_int / 1e7, m.lon_int / 1e7)
+            alt = float(np.float32(m.alt))
+            if frame == M.MAV_FRAME_GLOBAL_INT:
+                z = ref_alt - alt
+            elif frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
+                z = (self.config.home_alt - alt) - ref_alt  # as mavlink_receiver.cpp writes it
+            elif frame == M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT:
+                return None, "", "no valid terrain altitude", "keep"  # returns silently
+            else:
+                return None, "", f"invalid coordinate frame {frame}", f"text:{name} invalid coordinate frame {frame}"
+            pos = (x, y, float(np.float32(z)))
+        if vel_on:
+            vel = (m.vx, m.vy, m.vz)
+        if acc_on:
+            acc = (m.afx, m.afy, m.afz)
+        if R is not None:
+            vel = None if vel is None else tuple(float(c) for c in R @ np.array(vel))
+            acc = None if acc is None else tuple(float(c) for c in R @ np.array(acc))
+        if acc is not None and mask & FORCE_BIT:
+            return None, "", "force not supported", "text:SET_POSITION_TARGET_LOCAL_NED force not supported"
+        if pos is None and vel is None and acc is None:
+            return None, "", "no field present", ("keep" if is_global else f"text:{name} invalid")
+        yaw = m.yaw if not mask & YAW_BIT and math.isfinite(m.yaw) else (
+            self.hold_yaw if self.hold_yaw is not None else self.yaw)
+        return self._checked(pos, vel, acc, yaw, "keep")
+
+    def _checked(self, pos, vel, acc, yaw, fail: str):
+        for vec, limit in ((pos, SANE_POSITION), (vel, SANE_VELOCITY), (acc, SANE_ACCEL)):
+            if vec is not None and not all(math.isfinite(c) for c in vec):
+                return None, "", "non-finite value", fail
+            if vec is not None and max(abs(c) for c in vec) > limit:
+                return None, "", "value out of range", fail
         kind = ("pos" if pos is not None else "") + ("vel" if vel is not None else "") + \
             ("acc" if acc is not None else "")
         kind = {"pos": "pos", "posvel": "posvel", "posvelacc": "posvel", "posacc": "posvel",
                 "vel": "vel", "velacc": "vel", "acc": "acc"}[kind]
         try:
-            return Setpoint(pos, vel, acc, yaw), kind, ""
+            return Setpoint(pos, vel, acc, yaw), kind, "", "ok"
         except ValueError as exc:
-            return None, "", str(exc)
+            return None, "", str(exc), fail
 
     # commands ---------------------------------------------------------------------------
     def _ack(self, m, command: int, result: int) -> None:
@@ -271,6 +395,10 @@ class Commands:
         if cmd == M.MAV_CMD_REQUEST_MESSAGE:
             if nan(p[0]):
                 return M.MAV_RESULT_DENIED
+            if int(p[0]) == M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:  # ArduPilot MSG_ORIGIN, PX4's stream
+                lat, lon, alt = self.origin_latlon()
+                self._send(self.encoder.mav.gps_global_origin_encode(lat, lon, alt, self.t_us))
+                return M.MAV_RESULT_ACCEPTED
             msg = self._build(int(p[0]))
             if msg is None:
                 return M.MAV_RESULT_UNSUPPORTED

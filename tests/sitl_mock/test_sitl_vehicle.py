@@ -193,11 +193,21 @@ def test_px4_type_masks():
 
 
 def test_body_ned_is_rotated_by_yaw_into_local_ned():
-    v = px4(airborne=True, initial_position=(1, 1, -5), initial_yaw=math.pi / 2)
+    # ArduPilot (GCS_Mavlink.cpp): BODY_NED positions are offsets from the vehicle, rotated by yaw
+    v = Vehicle(VehicleConfig(autopilot="ardupilot", plant="paper", airborne=True, initial_position=(1, 1, -5),
+                              initial_yaw=math.pi / 2))
     g = Ground(v)
     g.setpoint(POS_ONLY | 0x400, pos=(2, 0, -1), vel=(1, 0, 0), frame=M.MAV_FRAME_BODY_NED)
-    # body x (forward) is east at yaw 90 deg; BODY_NED positions are offsets from the vehicle
+    # body x (forward) is east at yaw 90 deg
     assert v.external.position == pytest.approx((1, 3, -6), abs=1e-9)
+    g.setpoint(VEL_ONLY, vel=(1, 0, 0), frame=M.MAV_FRAME_BODY_NED)
+    assert v.external.velocity == pytest.approx((0, 1, 0), abs=1e-9)
+    # PX4 (mavlink_receiver.cpp): BODY_NED's position is ignored, the velocity rotated by the attitude
+    v = px4(airborne=True, initial_position=(1, 1, -5), initial_yaw=math.pi / 2)
+    g = Ground(v)
+    before = v.counters["setpoints_rejected"]
+    g.setpoint(POS_ONLY | 0x400, pos=(2, 0, -1), frame=M.MAV_FRAME_BODY_NED)
+    assert v.counters["setpoints_rejected"] == before + 1
     g.setpoint(VEL_ONLY, vel=(1, 0, 0), frame=M.MAV_FRAME_BODY_NED)
     assert v.external.velocity == pytest.approx((0, 1, 0), abs=1e-9)
 
