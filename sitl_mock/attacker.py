@@ -19,9 +19,16 @@ p_a = p_d + delta):
   signature block, which no longer verifies, so a vehicle that checks signatures
   drops it.  That is what signing is for.
 
-Setpoints in other frames (LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED) are relayed
-unchanged and counted (``setpoints_other_frame``): the attack is defined on the
-local-frame desired trajectory.
+SET_POSITION_TARGET_GLOBAL_INT (what MAVProxy's ``guided``, QGroundControl's "go to
+location" and DroneKit's ``simple_goto`` send) in GLOBAL(_INT) or
+GLOBAL_RELATIVE_ALT(_INT) gets the same delta on the ground: lat_int / lon_int move by
+delta's north / east metres (ArduPilot's ``Location::offset``, libraries/AP_Common/
+Location.cpp), alt by -delta_down, rounded to the wire's 1e-7 degree; velocity and
+acceleration (NED) as above.
+
+Setpoints in other frames (LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED, terrain) are
+relayed unchanged and counted (``setpoints_other_frame``): the attack is defined on the
+desired trajectory in the local or global frame.
 
 Time: the attack schedule is on the vehicle clock.  The attacker learns it from the
 time_boot_ms of the telemetry it relays upstream (ATTITUDE, LOCAL_POSITION_NED,
@@ -47,7 +54,13 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from .attacks import Attack, NoAttack
 from .codec import Decoder
+from .location import ardupilot_offset
 from .mavconst import AXIS_BITS, FORCE_BIT, FRAME_LOCAL_NED, MSG_SETPOINT
+
+MSG_SETPOINT_GLOBAL = M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT
+SETPOINT_IDS = frozenset((MSG_SETPOINT, MSG_SETPOINT_GLOBAL))
+GLOBAL_FRAMES = frozenset((M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                           M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT))
 
 TIME_BOOT_MS_MSGS = frozenset((
     M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
@@ -154,13 +167,13 @@ class Attacker:
     def from_upstream(self, data: bytes) -> bytes:
         self.counters["up_datagrams"] += 1
         pieces = split_frames(data)
-        if not any(mid == MSG_SETPOINT for _, _, mid in pieces):
+        if not any(mid in SETPOINT_IDS for _, _, mid in pieces):
             return data
         out = bytearray()
         changed = False
         for start, end, mid in pieces:
             frame = data[start:end]
-            if mid == MSG_SETPOINT:
+            if mid in SETPOINT_IDS:
                 new = self._tamper(frame)
                 if new is not None:
                     out += new
@@ -172,12 +185,13 @@ class Attacker:
     def _tamper(self, frame: bytes) -> Optional[bytes]:
         c = self.counters
         msgs = self._setpoint_decoder.decode(frame)
-        if len(msgs) != 1 or msgs[0].get_msgId() != MSG_SETPOINT:
+        if len(msgs) != 1 or msgs[0].get_msgId() not in SETPOINT_IDS:
             c["setpoints_bad"] += 1  # bad CRC or malformed: relayed as it came
             return None
         m = msgs[0]
         c["setpoints_seen"] += 1
-        if m.coordinate_frame != FRAME_LOCAL_NED:
+        is_global = m.get_msgId() == MSG_SETPOINT_GLOBAL
+        if m.coordinate_frame not in (GLOBAL_FRAMES if is_global else (FRAME_LOCAL_NED,)):
             c["setpoints_other_frame"] += 1
             return None
         wall = self.wall()
@@ -193,6 +207,14 @@ class Attacker:
         original, tampered = {}, {}
         for g, delta in enumerate((d, dd, ddd)):
             if g == 2 and mask & FORCE_BIT:
+                continue
+            if g == 0 and is_global:
+                if not mask & AXIS_BITS[0][0] and not mask & AXIS_BITS[0][1]:
+                    original.update(lat_int=m.lat_int, lon_int=m.lon_int)
+                    m.lat_int, m.lon_int = ardupilot_offset(m.lat_int, m.lon_int, delta[0], delta[1])
+                if not mask & AXIS_BITS[0][2]:
+                    original["alt"] = m.alt
+                    m.alt = m.alt - delta[2]  # up is -down
                 continue
             for i, name in enumerate(AXES[g]):
                 if not mask & AXIS_BITS[g][i]:  # this axis is present
