@@ -521,7 +521,7 @@ class GuardConfig:
                             structure=self.resolved_structure(), ki=v.ki, kd=v.kd, vel_max=v.vel_max,
                             accel_max_xy=v.accel_max_xy, jerk_max_xy=v.jerk_max_xy)
 
-    def envelope(self) -> Optional[Envelope]:
+    def vehicle_envelope(self) -> Optional[Envelope]:
         v = self.vehicle
         if not v.limits:
             return None
@@ -579,7 +579,7 @@ class GuardConfig:
                             delivery=c.delivery, rho=c.rho, phi=phi, u_max=c.u_max,
                             latency=c.latency, rate=t.rate, sigma_p=t.sigma_p, sigma_v=t.sigma_v,
                             noise_k=c.noise_k, accel_allowance=np.array(c.accel_allowance),
-                            envelope=self.envelope(), model_error=self.model_error())
+                            envelope=self.vehicle_envelope(), model_error=self.model_error())
 
 
 def config_summary(cfg: GuardConfig) -> dict[str, Any]:
