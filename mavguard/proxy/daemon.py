@@ -124,6 +124,7 @@ def build(args, log=None):
     from .alert import AlertStage
     from .compensate import CompensateStage
     from .params import ParamsStage, config_model, model_values_of
+    from .policy import install as install_policy
     from .record import RecordStage
     from .status import StatusStage
     from .telemetry import TelemetryStage
@@ -189,6 +190,12 @@ def build(args, log=None):
         raise UserError(str(exc)) from None
     key = sig.key
     gcs, vehicle = linksec.GatedLink(gcs, sig.gcs_gate), linksec.GatedLink(vehicle, sig.vehicle_gate)
+    try:  # who may command the vehicle, the setpoint envelope, the filters, the rate (policy.py)
+        gcs, vehicle, policy, policy_info = install_policy(cfg, gcs, vehicle)
+    except ValueError as exc:
+        gcs.close()
+        vehicle.close()
+        raise UserError(str(exc)) from None
     opts = GuardOptions(mode=args.mode, signing_key=key, signing_timestamp=sig.start_timestamp,
                         sysid=args.sysid, compid=args.compid,
                         request_rates=not args.no_rate_requests, max_behind=args.max_behind,
@@ -217,19 +224,22 @@ def build(args, log=None):
     params = ParamsStage(cfg, estimators)
     stages = [DetectStage(estimators), compensate,
               TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
-              params, alert, sig.stage, StatusStage(estimators, args.status_interval)]
+              params, alert, sig.stage, policy, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
     if not args.switch_interval > 0:
         raise UserError("--switch-interval must be positive")
-    fwd = Forwarder(gcs, vehicle, guard, compensate, pipeline=args.pipeline, recording=recording,
+    # the loop rewrites through the envelope's clip: the guard's own setpoints stay inside it
+    fwd = Forwarder(gcs, vehicle, guard, policy.compensation(compensate), pipeline=args.pipeline,
+                    recording=recording,
                     switch_interval=args.switch_interval * 1e-6)
     info = {"mode": args.mode, "compensation": comp_mode if args.mode == "compensate" else "none",
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
             "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg)}
     info.update(sig.info())
+    info.update(policy_info)
     for text in sig.warnings:
         guard.log({"event": "warning", "text": text})
     if args.mode == "compensate" and comp_mode == "none":
@@ -300,4 +310,5 @@ def summary(fwd, guard, record, alert, reason: str, wall: float) -> dict:
             "vehicles": {str(k): guard.summary(v) for k, v in guard.vehicles.items()},
             "flags": flags, "recording": {} if record is None else record.counts(),
             "signing": next((s.document() for s in guard.stages if isinstance(s, linksec.SigningStage)), None),
+            "link": next((s.document() for s in guard.stages if hasattr(s, "ledger")), None),
             "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}
