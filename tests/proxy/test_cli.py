@@ -30,7 +30,10 @@ def run(*args, timeout=30):
 
 
 @pytest.mark.parametrize("args, what", [
-    (["--gcs", "tcp:127.0.0.1:5760", "--vehicle", "udpout:127.0.0.1:14540"], "only UDP links"),
+    (["--gcs", "udpbcast:127.0.0.1:5760", "--vehicle", "udpout:127.0.0.1:14540"], "scheme must be one of"),
+    (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "serial:/dev/no-such-tty:57600"], "cannot open serial"),
+    (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:1", "--signing-key-file", "/no/key"],
+     "does not exist"),
     (["--gcs", "udpin:127.0.0.1", "--vehicle", "udpout:127.0.0.1:14540"], "expected udpin:HOST:PORT"),
     (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:127.0.0.1:0"], "needs the peer's port"),
     (["--gcs", "udpin:127.0.0.1:0", "--vehicle", "udpout:no.such.host.invalid:1"], "cannot resolve"),
