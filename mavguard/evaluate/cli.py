@@ -20,7 +20,8 @@ from mavguard.options import UserError, positive, write_json
 
 __all__ = ["add_parser", "run", "evaluate", "SUITES", "VEHICLES"]
 
-SUITES = ("legit",)
+SUITES = ("legit", "attacks", "budget")
+BASELINE_TUNING = "baselines.json"  # shipped in configs/: the baselines' thresholds (baselines/__init__.py)
 VEHICLES = ("paper", "px4", "arducopter")
 MIN_DURATION = 20.0  # s: takeoff, the setpoint mode's entry and a landing need most of it
 
@@ -39,7 +40,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                     "same seed gives the same figures with any number of workers.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--suite", choices=SUITES, default="legit",
-                   help="legit: legitimate flights (false alarms and rewrites are the figures)")
+                   help="legit: legitimate flights (false alarms and rewrites are the figures); attacks: "
+                        "each flight gets one attack (random kind parameters, onset and maneuver) and is "
+                        "flown again without it, for the proposed chain and the baselines (chi-square, "
+                        "CUSUM, sliding-mode observer): detection rate, delay, false alarms before onset, "
+                        "Upsilon_p added; budget: the largest position deviation an attacker can cause "
+                        "before the attack flag rises (docs/evaluation.md)")
     p.add_argument("--flights", type=positive(int), default=20, metavar="N", help="flights per vehicle")
     p.add_argument("--duration", type=positive(float), default=60.0, metavar="S",
                    help=f"planned length of each flight in vehicle seconds, takeoff and landing included "
@@ -60,6 +66,17 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=positive(int), default=1, metavar="N",
                    help="processes flying in parallel (the results do not depend on it)")
     p.add_argument("--json", metavar="OUT", help="write the figures and every flight's record as JSON")
+    p.add_argument("--kinds", metavar="KIND[,KIND]",
+                   help="attacks suite: the attack kinds to cycle through (default: all of "
+                        "bias, hybrid, step, ramp, drift, intermittent, freeze, disguised, velocity, accel)")
+    p.add_argument("--plots", metavar="DIR", help="attacks suite: write roc.png and delays.png there")
+    p.add_argument("--baselines", metavar="FILE",
+                   help=f"attacks suite: the baselines' tuning (default: configs/{BASELINE_TUNING})")
+    p.add_argument("--tune-baselines", metavar="OUT",
+                   help="legit suite: tune the baselines' thresholds to the proposed chain's false-alarm "
+                        "rate on these flights and write the tuning to OUT")
+    p.add_argument("--sigma-p", default="0,0.02", metavar="S[,S]",
+                   help="budget suite: the telemetry position noise levels [m] (velocity noise 2.5x)")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
     return p
@@ -68,14 +85,51 @@ def add_parser(sub) -> argparse.ArgumentParser:
 # --- running ------------------------------------------------------------------------
 
 def _one(job: tuple) -> tuple:
-    """One flight (a worker's unit): (index, record without wall time, wall s)."""
-    seed, i, duration, vehicle, autopilot, noise, mode, config, gains, plant = job
+    """One flight (a worker's unit): (index, record without wall time, wall s[, recording])."""
+    seed, i, duration, vehicle, autopilot, noise, mode, config, gains, plant = job[:10]
+    record = len(job) > 10 and job[10]
     from .flights import flight
     from .lockstep import fly
 
     f = flight(seed, i, duration=duration, vehicle=vehicle, autopilot=autopilot, noise=noise)
-    r = fly(f, mode=mode, config=config, gains=gains, plant=plant)
-    return i, {**r.flight, **r.result}, r.wall_s
+    if not record:
+        r = fly(f, mode=mode, config=config, gains=gains, plant=plant)
+        return i, {**r.flight, **r.result}, r.wall_s
+    from .record import Recorder
+
+    rec = Recorder()
+    r = fly(f, mode=mode, config=config, gains=gains, plant=plant, stages=[rec])
+    return i, {**r.flight, **r.result}, r.wall_s, rec.recording()
+
+
+def pool_map(fn, jobs: list, workers: int, progress=None) -> list:
+    """``fn`` over ``jobs`` in ``workers`` forked processes (1: here), results in job order.
+    Each job must depend on itself alone, so the results do not depend on ``workers``."""
+    out: list = []
+    try:  # a colleague's reusable parallel map, when the project has it
+        from mavguard import fleet  # type: ignore[attr-defined]
+    except ImportError:
+        fleet = None
+    if workers > 1 and len(jobs) > 1 and fleet is not None and hasattr(fleet, "map"):
+        for res in fleet.map(fn, jobs, workers=workers):
+            out.append(res)
+            if progress:
+                progress.step()
+        return out
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+            for res in pool.imap(fn, jobs):
+                out.append(res)
+                if progress:
+                    progress.step()
+        return out
+    for job in jobs:
+        out.append(fn(job))
+        if progress:
+            progress.step()
+    return out
 
 
 class _Progress:
@@ -107,15 +161,17 @@ class _Progress:
 
 def evaluate(*, flights: int, duration: float = 60.0, seed: int = 0, vehicle: str = "paper",
              autopilot: str = "px4", noise: str = "off", mode: str = "compensate", config: Optional[str] = None,
-             gains: Optional[str] = None, workers: int = 1, progress: bool = False) -> dict:
-    """Fly ``flights`` legitimate flights of one vehicle; (figures, per-flight records)."""
+             gains: Optional[str] = None, workers: int = 1, progress: bool = False, record: bool = False) -> dict:
+    """Fly ``flights`` legitimate flights of one vehicle; (figures, per-flight records).
+    ``record``: also what the guard saw in each (``recordings``, for the baselines' tuning)."""
     from .lockstep import plant_for
 
     try:
         plant = plant_for(vehicle)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    jobs = [(seed, i, duration, vehicle, autopilot, noise, mode, config, gains, plant) for i in range(flights)]
+    jobs = [(seed, i, duration, vehicle, autopilot, noise, mode, config, gains, plant) + ((True,) if record else ())
+            for i in range(flights)]
     prog = _Progress(flights, vehicle, progress)
     out: list = []
     if workers > 1 and flights > 1:
@@ -130,9 +186,12 @@ def evaluate(*, flights: int, duration: float = 60.0, seed: int = 0, vehicle: st
             out.append(_one(job))
             prog.step()
     out.sort(key=lambda r: r[0])
-    records = [rec for _, rec, _ in out]
-    walls = [w for _, _, w in out]
-    return {"vehicle": vehicle, "plant": plant, "records": records, "wall_s": walls}
+    records = [o[1] for o in out]
+    walls = [o[2] for o in out]
+    res = {"vehicle": vehicle, "plant": plant, "records": records, "wall_s": walls}
+    if record:
+        res["recordings"] = [o[3] for o in out]
+    return res
 
 
 def _kinds_flown(rec: dict) -> dict:
@@ -196,6 +255,16 @@ def _table(rows: list, head: list) -> str:
 
 
 def run(args) -> int:
+    if args.suite != "attacks":
+        for opt in ("kinds", "plots", "baselines"):
+            if getattr(args, opt):
+                raise UserError(f"--{opt} is for --suite attacks")
+    if args.tune_baselines and args.suite != "legit":
+        raise UserError("--tune-baselines is for --suite legit (the baselines are tuned on legitimate flights)")
+    if args.suite in ("attacks", "budget"):
+        from . import suites
+
+        return suites.run_attacks(args) if args.suite == "attacks" else suites.run_budget(args)
     if args.duration < MIN_DURATION:
         raise UserError(f"--duration must be at least {MIN_DURATION:g} s (takeoff, entry and landing), "
                         f"got {args.duration:g}")
@@ -205,12 +274,8 @@ def run(args) -> int:
             raise UserError(f"--vehicle: unknown vehicle {v!r}; choose from {', '.join(VEHICLES)}")
     if not vehicles:
         raise UserError("--vehicle: give a vehicle")
-    if args.json:
-        from pathlib import Path
-
-        d = Path(args.json).resolve().parent
-        if not d.is_dir():
-            raise UserError(f"cannot write {args.json}: directory {d} does not exist")
+    for out in (args.json, args.tune_baselines):
+        check_writable(out)
     from .lockstep import plant_for
 
     for v in vehicles:  # every vehicle known before the first flight
@@ -227,16 +292,33 @@ def run(args) -> int:
         ap = args.autopilot or ("ardupilot" if v == "arducopter" else "px4")
         results[v] = evaluate(flights=args.flights, duration=args.duration, seed=args.seed, vehicle=v, autopilot=ap,
                               noise=args.noise, mode=args.mode, config=args.config, gains=args.gains,
-                              workers=args.workers, progress=not args.no_progress)
+                              workers=args.workers, progress=not args.no_progress,
+                              record=bool(args.tune_baselines))
         results[v]["autopilot"] = ap
     _print(results, args)
     if args.json:
-        write_json(args.json, document(results, args))
+        write_json(args.json, document({v: {k: x for k, x in r.items() if k != "recordings"}
+                                        for v, r in results.items()}, args))
+    if args.tune_baselines:
+        from . import suites
+
+        suites.write_baseline_tuning(args, results)
     errors = sum(figures(r["records"])["stage_errors"] for r in results.values())
     if errors:
         print(f"mavguard: error: {errors} guard stage errors (see per_flight[].stage_error_lines)", file=sys.stderr)
         return 1
     return 0
+
+
+def check_writable(out: Optional[str]) -> None:
+    """One line now, not a traceback after the flights, when ``out`` cannot be written."""
+    if not out:
+        return
+    from pathlib import Path
+
+    d = Path(out).resolve().parent
+    if not d.is_dir():
+        raise UserError(f"cannot write {out}: directory {d} does not exist")
 
 
 def document(results: dict, args) -> dict:

@@ -449,15 +449,24 @@ class FlightResult:
 
 
 def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = None, gains: Optional[str] = None,
-        attack=None, plant: Optional[str] = None, max_extra: float = 60.0, keep: Optional[dict] = None) -> FlightResult:
+        attack=None, plant: Optional[str] = None, max_extra: float = 60.0, keep: Optional[dict] = None,
+        onset_at: Optional[tuple] = None, stages: Optional[list] = None,
+        trace: Optional[list] = None) -> FlightResult:
     """Fly ``flight`` through the guard in lockstep; its counters.
 
-    ``attack``: a ``sitl_mock.attacks.Attack`` applied by the mock's in-path attacker
-    (``sitl_mock.attacker.Attacker``) between the guard and the vehicle (None: a
-    legitimate flight).  ``plant``: the mock's plant (default: ``plant_for(flight.vehicle)``).
-    ``keep``: a dict that receives the raw records (for tests and diagnosis).
+    ``attack``: a ``sitl_mock.attacks.Attack`` (or ``sitl_mock.attack_kinds`` one) applied
+    by the mock's in-path attacker (``sitl_mock.attack_kinds.InPathAttacker``, which is
+    ``sitl_mock.attacker.Attacker`` for the additive attacks) between the guard and the
+    vehicle (None: a legitimate flight).  ``onset_at``: (segment index, fraction, length
+    s): the attack starts ``fraction`` of the way into that segment, when the GCS gets
+    there, and lasts ``length`` s (its ``onset`` and ``until`` are set then; before, the
+    attack is off).  ``plant``: the mock's plant (default: ``plant_for(flight.vehicle)``).
+    ``stages``: more passive stages to append after the daemon's (a recorder).
+    ``trace``: a list that receives (t, x, y, z, |e_p| or nan) of the vehicle's true
+    position every 20 ms of the setpoint phase.  ``keep``: a dict that receives the raw
+    records (for tests and diagnosis).
     """
-    from sitl_mock.attacker import Attacker
+    from sitl_mock.attack_kinds import InPathAttacker as Attacker
     from sitl_mock.vehicle import STEP_US, Vehicle, VehicleConfig
 
     w0 = time.perf_counter()
@@ -475,15 +484,22 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
     relay = None
     if attack is not None:
         relay = Attacker(attack, wall=lambda: vehicle.t)
+        if onset_at is not None:
+            attack.onset, attack.until = math.inf, None
     gcs = GcsScript(flight)
     log_lines: list = []
     obs: list = []
 
-    def observer(stages):
-        est = next(st.estimators for st in stages if type(st).__name__ == "DetectStage")
-        warmup = next(st.warmup for st in stages if type(st).__name__ == "AlertStage")
+    extra = list(stages or ())
+
+    def observer(daemon_stages):
+        est = next(st.estimators for st in daemon_stages if type(st).__name__ == "DetectStage")
+        warmup = next(st.warmup for st in daemon_stages if type(st).__name__ == "AlertStage")
         obs.append(_Observer(est, warmup))
-        return obs
+        for st in extra:
+            if hasattr(st, "bind"):
+                st.bind(est, warmup)
+        return obs + extra
 
     guard, compensate, alert, fwd = daemon_guard(daemon_args(mode, config, gains), log_lines.append, observer)
     obs = obs[0]
@@ -513,6 +529,7 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
                 counts["guard_frames_to_gcs"] += 1
                 gcs.receive(data, now)
 
+    armed_at = onset_at is not None and relay is not None  # the onset is set when the GCS gets there
     end_us = int((flight.duration + max_extra) * 1e6)
     next_tick = 0.0
     reason = "timeout"
@@ -530,6 +547,10 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
                 guard.process([VehicleDatagram(now, t_ns, items)])
                 flush(now)
         # the vehicle's truth against what the GCS asks for, at each telemetry sample time
+        if trace is not None and vehicle.t_us % 20000 == 0 and gcs.phase == "fly":
+            p = vehicle.true_state.position
+            trace.append((round(now, 6), p[0], p[1], p[2],
+                          math.dist(p, gcs.ref_p) if gcs.ref_p is not None else math.nan))
         if vehicle.t_us % 20000 == 0 and gcs.phase == "fly" and gcs.ref_p is not None:
             kind = gcs.kind_at(now)[0]
             p = vehicle.true_state.position
@@ -538,7 +559,15 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
             tr[0] += 1
             tr[1] += e
             tr[2] = max(tr[2], e)
-        for data in gcs.poll(now):
+        sent = gcs.poll(now)
+        if armed_at and gcs.seg_i >= onset_at[0]:
+            armed_at = False
+            if gcs.seg_i == onset_at[0] and gcs.phase == "fly":
+                seg = flight.segments[onset_at[0]]
+                attack.onset = gcs.seg_t0 + onset_at[1] * seg.duration
+                attack.until = attack.onset + onset_at[2]
+            # else the GCS went past it (it landed early): the attack stays off
+        for data in sent:
             counts["gcs_datagrams"] += 1
             items = split(data)
             sps = []
@@ -640,4 +669,14 @@ def _summarise(flight, gcs, guard, obs, log_lines, counts, rewrites_by_kind, tra
                  "mode_last": vehicle.mode, "armed_last": vehicle.armed},
         "segments_flown": len(gcs.seg_starts),
         "attacker": None if relay is None else relay.counters["setpoints_tampered"],
+        **({} if relay is None else {"attack": _attack_record(relay.attack)}),
     }
+
+
+def _attack_record(attack) -> dict:
+    """The attack as flown: its kind and parameters, its onset and end (vehicle s)."""
+    d = dict(attack.describe())
+    for k in ("onset", "until"):
+        v = getattr(attack, k, None)
+        d[k] = None if v is None or not math.isfinite(v) else round(float(v), 6)
+    return d
