@@ -16,6 +16,12 @@ decodes every message; for the rewrite, parse, set the fields, pack again):
   64 KiB): microseconds per KiB, and their ratio, 1.0 for linear time
   (``tests/protocol/test_frames.py`` checks the same claim by counting, not timing).
 
+Signing, microseconds per frame, against pymavlink's own (``MAVLink.parse_buffer``
+with ``signing.secret_key`` set: ``check_signature``; ``pack`` with ``sign_outgoing``):
+the GCS gate on a good signed setpoint (signature, stream, replay check; each call a new
+frame, newer timestamp), on a forged one, the bare SHA-256 (the floor), signing one
+frame; and what the gate adds as a multiple of splitting the same setpoint.
+
 Recording, frames per second over ``--frames`` frames (2000 distinct frames of random
 types, MAVLink 1 and 2, some signed: the recording tests' traffic): tlog write of bytes
 (validated) and of ``protocol.Frame`` (already split), tlog read, MCAP write of raw
@@ -39,6 +45,7 @@ import tempfile
 import time
 import timeit
 from pathlib import Path
+from typing import Optional
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -158,6 +165,61 @@ def protocol_figures(number: int, repeat: int) -> list[dict]:
     return rows
 
 
+def signing_figures(number: int, repeat: int) -> dict:
+    """The gate's verification and the guard's signing, each against pymavlink's."""
+    import hashlib
+    import itertools
+
+    from mavguard.protocol.signing import Signer, mavlink_timestamp
+    from mavguard.proxy.linksec import GcsGate
+
+    key = bytes(range(32))
+    n = number * repeat + 10
+    ts = mavlink_timestamp()
+    msg = dialect.MAVLink_set_position_target_local_ned_message(
+        1000, 1, 1, 1, MASK_POSITION_YAW, 0.75, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, 0)
+
+    def signed_stream(count):
+        mav = dialect.MAVLink(None, 255, 190)
+        mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = key, True, ts
+        return [bytes(msg.pack(mav)) for _ in range(count)]
+
+    ours_frames, theirs_frames = signed_stream(n), signed_stream(n)
+    gate = GcsGate(key)
+    if gate(ours_frames[0]) is not ours_frames[0]:
+        raise AssertionError("the gate refused a good frame")
+    rx = dialect.MAVLink(None)
+    rx.robust_parsing = True
+    rx.signing.secret_key = key
+    if rx.parse_buffer(theirs_frames[0])[0].get_type() != "SET_POSITION_TARGET_LOCAL_NED":
+        raise AssertionError("pymavlink refused a good frame")
+    forged = bytearray(ours_frames[1])
+    forged[-1] ^= 1
+    forged = bytes(forged)
+    good_ours, good_theirs = itertools.islice(ours_frames, 2, None), itertools.islice(theirs_frames, 2, None)
+    unsigned = _pack(msg, 4, 255, 190)
+    signer = Signer(key, 1)
+    tx = dialect.MAVLink(None, 255, 190)
+    tx.signing.secret_key, tx.signing.sign_outgoing, tx.signing.timestamp = key, True, ts
+    part = ours_frames[1][:-6]
+    rows = []
+    for what, ours, theirs in [
+        ("verify a good signed setpoint (gate)", lambda: gate(next(good_ours)),
+         lambda: rx.parse_buffer(next(good_theirs))),
+        ("refuse a forged setpoint (gate)", lambda: gate(forged), lambda: rx.parse_buffer(forged)),
+        ("SHA-256 of key + frame, the floor", lambda: hashlib.sha256(key + part).digest()[:6],
+         lambda: hashlib.sha256(key + part).digest()[:6]),
+        ("sign a setpoint (Signer.sign)", lambda: signer.sign(unsigned), lambda: msg.pack(tx)),
+    ]:
+        us, ref = best_us(ours, number, repeat), best_us(theirs, number, repeat)
+        rows.append({"what": what, "mavguard_us": us, "pymavlink_us": ref, "ratio": ref / us})
+    if gate.counts.dropped["replayed"] or gate.counts.dropped["bad_signature"] != number * repeat:
+        raise AssertionError(f"the gate's verdicts were not what was timed: {gate.counts.dropped}")
+    peek_us = best_us(lambda: split(ours_frames[1]), number, repeat)
+    return {"rows": rows, "split_setpoint_us": peek_us,
+            "gate_over_split": rows[0]["mavguard_us"] / peek_us}
+
+
 def linear_split(repeat: int, small: int = 8_000, factor: int = 8) -> dict:
     """Cost of splitting adversarial input per KiB at ``small`` and ``factor`` x ``small`` bytes."""
     a, b = adversarial(small), adversarial(small * factor)
@@ -229,14 +291,20 @@ def recording_figures(directory: Path, n: int) -> list[dict]:
 
 # --------------------------------------------------------------------------------------
 
-def report(proto: list[dict], lin: dict, rec: list[dict]) -> str:
-    w = max(len(r["what"]) for r in proto + rec)
+def report(proto: list[dict], lin: dict, rec: list[dict], sig: Optional[dict] = None) -> str:
+    w = max(len(r["what"]) for r in proto + rec + (sig["rows"] if sig else []))
     out = [f"{'protocol, us per call':<{w}}  {'mavguard':>9}  {'pymavlink':>9}  {'pymavlink / mavguard':>20}"]
     out += [f"{r['what']:<{w}}  {r['mavguard_us']:9.2f}  {r['pymavlink_us']:9.2f}  {r['ratio']:19.1f}x"
             for r in proto]
     out += ["", f"split of adversarial input: {lin['small_us_per_kib']:.0f} us/KiB at {lin['small_bytes']} B, "
             f"{lin['large_us_per_kib']:.0f} us/KiB at {lin['large_bytes']} B: ratio per byte "
             f"{lin['ratio_per_byte']:.2f} (1.0: linear time)", ""]
+    if sig:
+        out += [f"{'signing, us per frame':<{w}}  {'mavguard':>9}  {'pymavlink':>9}  {'pymavlink / mavguard':>20}"]
+        out += [f"{r['what']:<{w}}  {r['mavguard_us']:9.2f}  {r['pymavlink_us']:9.2f}  {r['ratio']:19.1f}x"
+                for r in sig["rows"]]
+        out += [f"the gate's verification is {sig['gate_over_split']:.1f}x split of the same signed setpoint "
+                f"({sig['split_setpoint_us']:.2f} us), which the loop does after the gate", ""]
     out += [f"{'recording':<{w}}  {'frames/s':>9}  {'target':>9}  {'x target':>20}"]
     out += [f"{r['what']:<{w}}  {r['frames_per_s'] / 1000:8.0f}k  {r['target'] / 1000:8.0f}k  {r['x_target']:19.1f}x"
             for r in rec]
@@ -257,13 +325,14 @@ def main(argv=None) -> int:
     print(f"{platform.python_implementation()} {platform.python_version()}, {platform.machine()}; "
           f"protocol best of {args.repeat} x {args.number} calls, recording {args.frames} frames", flush=True)
     proto = protocol_figures(args.number, args.repeat)
+    sig = signing_figures(args.number, args.repeat)
     lin = linear_split(args.repeat)
     with tempfile.TemporaryDirectory(dir=args.dir) as d:
         rec = recording_figures(Path(d), args.frames)
-    print(report(proto, lin, rec))
+    print(report(proto, lin, rec, sig))
     if args.json:
-        Path(args.json).write_text(json.dumps({"protocol": proto, "linear_split": lin, "recording": rec},
-                                              indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"protocol": proto, "linear_split": lin, "recording": rec,
+                                               "signing": sig}, indent=1) + "\n")
     return 0
 
 

@@ -21,6 +21,8 @@ def test_bench_reports_every_figure(tmp_path, capsys):
     assert len(res["protocol"]) == 5 and len(res["recording"]) == 7
     figures = [r[k] for r in res["protocol"] for k in ("mavguard_us", "pymavlink_us")]
     figures += [r["frames_per_s"] for r in res["recording"]] + [res["linear_split"]["ratio_per_byte"]]
+    assert len(res["signing"]["rows"]) == 4  # the gate's verification and signing against pymavlink's
+    figures += [r[k] for r in res["signing"]["rows"] for k in ("mavguard_us", "pymavlink_us")]
     assert all(math.isfinite(x) and x > 0 for x in figures)
     out = capsys.readouterr().out
     assert all(r["what"] in out for r in res["protocol"] + res["recording"]) and "linear time" in out
