@@ -15,7 +15,6 @@ import os
 import signal
 import sys
 import time
-from typing import Optional
 
 from mavguard.estimation.engine import Engine
 from mavguard.options import UserError, guard_config, guard_gains
