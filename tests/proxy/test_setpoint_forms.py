@@ -19,17 +19,15 @@ No sockets, no processes.
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from mavguard.estimation.model import Reference
 from mavguard.protocol.frames import split
 from mavguard.proxy import compensate
-from mavguard.proxy.autopilot import interpret
+from mavguard.proxy.events import Setpoint
 from mavguard.proxy.geodesy import LOCATION_SCALING_FACTOR, ardupilot_latlon, ardupilot_ne
 from sitl_mock.location import ardupilot_offset, ardupilot_vector_from_origin_ne
 from sitl_mock.vehicle import Vehicle, VehicleConfig
@@ -153,10 +151,9 @@ def test_a_correction_is_written_back_in_the_gcs_form(autopilot, kind, frame, ma
     outcome, target = _mock_reads(v, data)
     if outcome != "accepted":
         return
-    sp = h.from_gcs(data)[0]
+    h.from_gcs(data)
     ev = h.guard.vehicles[1]
     msg_sp = split(data)[0]
-    from mavguard.proxy.events import Setpoint
     s = Setpoint(msg_sp)
     it = s.interpreted(12 if autopilot == "px4" else 3, h.guard.context(ev, h.clock()))
     ref = it.ref
@@ -187,7 +184,8 @@ def test_ardupilot_location_math_guard_and_mock_agree_to_a_centimetre_over_kilom
             ardupilot_vector_from_origin_ne(o_lat, o_lon, lat, lon), abs=2e-3)
         lat2, lon2 = ardupilot_latlon(o_lat, o_lon, n, e)
         n2, e2 = ardupilot_ne(o_lat, o_lon, lat2, lon2)
-        assert abs(n2 - n) <= 0.5 * LOCATION_SCALING_FACTOR + 1e-3 and abs(e2 - e) <= 0.5 * LOCATION_SCALING_FACTOR + 1e-3
+        half = 0.5 * LOCATION_SCALING_FACTOR + 1e-3
+        assert abs(n2 - n) <= half and abs(e2 - e) <= half
 
 
 def test_a_naive_tangent_plane_is_off_by_decimetres_at_kilometres():
