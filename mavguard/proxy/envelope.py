@@ -59,6 +59,7 @@ _ATT_RATE_IGNORE = (1, 2, 4)
 _ATT_THROTTLE_IGNORE = 64
 _ATT_ATTITUDE_IGNORE = 128
 _AXES = ("x", "y", "z")
+_FIELDS_LOCAL = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz")
 _INSET = 1e-3  # m: a clipped position lands this far inside the fence
 
 
@@ -132,33 +133,39 @@ class SetpointEnvelope:
     def check_local_ned(self, f: tuple) -> Optional[Violation]:
         """``f``: SET_POSITION_TARGET_LOCAL_NED's fields in pymavlink's order."""
         mask, coord = f[12], f[15]
-        pos_used = [not mask & (1 << i) for i in range(3)]
-        for i, name in enumerate(_AXES):
-            if pos_used[i] and not math.isfinite(f[1 + i]):
-                return Violation(name, f[1 + i], f"{name}={_fmt(f[1 + i])} is not finite")
-        for base, bit0, names in ((4, 3, ("vx", "vy", "vz")), (7, 6, ("afx", "afy", "afz"))):
-            for i, name in enumerate(names):
-                if not mask & (1 << (bit0 + i)) and not math.isfinite(f[base + i]):
-                    return Violation(name, f[base + i], f"{name}={_fmt(f[base + i])} is not finite")
-        if not mask & YAW_IGNORE and not math.isfinite(f[10]):
-            return Violation("yaw", f[10], f"yaw={_fmt(f[10])} is not finite")
-        if not mask & YAW_RATE_IGNORE:
-            if not math.isfinite(f[11]):
-                return Violation("yaw_rate", f[11], f"yaw_rate={_fmt(f[11])} is not finite")
-            if abs(f[11]) > self.max_rate:
-                return Violation("yaw_rate", f[11], f"yaw_rate={_fmt(f[11])} rad/s beyond max_rate {_fmt(self.max_rate)}")
-        if coord == FRAME_LOCAL_NED:
-            v = self._position(f[1], f[2], f[3], pos_used)
+        if not math.isfinite(f[1] + f[2] + f[3] + f[4] + f[5] + f[6] + f[7] + f[8] + f[9] + f[10] + f[11]):
+            why = self._non_finite(f, mask)  # some field is NaN or inf: is it a used one?
+            if why is not None:
+                return why
+        if not mask & YAW_RATE_IGNORE and abs(f[11]) > self.max_rate:
+            return Violation("yaw_rate", f[11], f"yaw_rate={_fmt(f[11])} rad/s beyond max_rate {_fmt(self.max_rate)}")
+        if coord == FRAME_LOCAL_NED and mask & 7 != 7:
+            v = self._position(f[1], f[2], f[3], [not mask & 1, not mask & 2, not mask & 4])
             if v is not None:
                 return v
-        speed = _norm(f[4:7], mask, 3)
-        if speed > self.max_speed:
-            return Violation("velocity", speed, f"velocity |{_fmt(speed)}| m/s beyond max_speed {_fmt(self.max_speed)}")
-        if not mask & FORCE_SET:
-            acc = _norm(f[7:10], mask, 6)
-            if acc > self.max_accel:
+        if mask & 0x38 != 0x38:
+            speed2 = f[4] * f[4] + f[5] * f[5] + f[6] * f[6] if not mask & 0x38 else _norm(f[4:7], mask, 3) ** 2
+            if speed2 > self.max_speed * self.max_speed:
+                speed = math.sqrt(speed2)
+                return Violation("velocity", speed,
+                                 f"velocity |{_fmt(speed)}| m/s beyond max_speed {_fmt(self.max_speed)}")
+        if mask & 0x1C0 != 0x1C0 and not mask & FORCE_SET:
+            acc2 = f[7] * f[7] + f[8] * f[8] + f[9] * f[9] if not mask & 0x1C0 else _norm(f[7:10], mask, 6) ** 2
+            if acc2 > self.max_accel * self.max_accel:
+                acc = math.sqrt(acc2)
                 return Violation("acceleration", acc,
                                  f"acceleration |{_fmt(acc)}| m/s^2 beyond max_accel {_fmt(self.max_accel)}")
+        return None
+
+    @staticmethod
+    def _non_finite(f: tuple, mask: int) -> Optional[Violation]:
+        for i, name in enumerate(_FIELDS_LOCAL):  # x .. afz: bits 0..8
+            if not mask & (1 << i) and not math.isfinite(f[1 + i]):
+                return Violation(name, f[1 + i], f"{name}={_fmt(f[1 + i])} is not finite")
+        if not mask & YAW_IGNORE and not math.isfinite(f[10]):
+            return Violation("yaw", f[10], f"yaw={_fmt(f[10])} is not finite")
+        if not mask & YAW_RATE_IGNORE and not math.isfinite(f[11]):
+            return Violation("yaw_rate", f[11], f"yaw_rate={_fmt(f[11])} is not finite")
         return None
 
     def _position(self, x: float, y: float, z: float, used) -> Optional[Violation]:

@@ -301,6 +301,8 @@ class GcsPolicy(_Side):
         self.rate = rate
         self.burst = burst if burst > 0 else rate
         self._buckets: dict = {}
+        #: only the envelope applies to the trusted GCS's frames (the hot path's fast case)
+        self._plain = not (sysid or compid or self.filters is not None or rate > 0)
 
     def _source_ok(self, f: Frame) -> bool:
         return (not self.sysid or f.sysid == self.sysid) and (not self.compid or f.compid == self.compid)
@@ -318,8 +320,22 @@ class GcsPolicy(_Side):
     def admit(self, data: bytes, addr) -> Optional[bytes]:
         now = self.clock()
         trust = self.trust
-        items = split(data)
         trusted = trust.seen(addr, now)
+        if trusted and self._plain and data.find(b"\xfd", 1) < 0 and data.find(b"\xfe", 1) < 0:
+            # The trusted GCS, nothing but the envelope to apply, and no start marker past the
+            # first byte: no frame can begin anywhere but at 0 (for the vehicle's parser either),
+            # so its header's msgid says all: pass unless it is a setpoint.
+            b0 = data[0] if data else 0
+            if b0 == 0xFD:
+                mid = data[7] | data[8] << 8 | data[9] << 16 if len(data) >= 10 else -1
+            elif b0 == 0xFE:
+                mid = data[5] if len(data) >= 6 else -1
+            else:
+                mid = -1
+            if mid not in ENVELOPE_IDS:
+                self._count_peer(peer_name(addr))
+                return data
+        items = split(data)
         src_rule = bool(self.sysid or self.compid)
         if not trusted and trust.may_take(addr, now):
             if not src_rule or any(type(it) is Frame and self._source_ok(it) for it in items):

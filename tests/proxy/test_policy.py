@@ -162,6 +162,21 @@ def test_garbage_passes_from_the_trusted_peer_only_and_frames_are_cut_not_the_da
     assert out == gcs_heartbeat() + junk
 
 
+def test_a_setpoint_hidden_in_a_bad_frame_is_found_and_judged():
+    """The fast case (one frame, no start marker past byte 0) never hides a frame: a
+    HEARTBEAT header whose length covers a NaN setpoint (bad CRC, so the vehicle's parser
+    resyncs into it) goes through the full split, and the setpoint is cut out."""
+    g, _ = gate(envelope=ENV)
+    g.admit(gcs_heartbeat(), GCS_A)  # trusted already: the fast case applies
+    inner = sp(p=(math.nan, 0.0, -5.0))
+    outer = bytearray(gcs_heartbeat())
+    outer[1] = 9 + len(inner)  # payload length now spans the setpoint; CRC bad
+    crafted = bytes(outer[:19]) + inner + bytes(outer[19:])
+    out = g.admit(crafted, GCS_A)
+    assert out is not None and 84 not in msgids(out) and inner not in out
+    assert g.ledger.keys == {("envelope", "127.0.0.1:40001", "x"): 1}
+
+
 # -- mavlink-router's filters ---------------------------------------------------------------
 
 # (key, value, (msgid, sysid, compid) that must be dropped, one that must pass)
