@@ -63,7 +63,7 @@ from .events import GcsDatagram, GuardSetpoint, Telemetry, VehicleDatagram
 from .geodesy import VehicleGeo
 from .vehicle import AttitudeSample, VehicleState
 
-__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST"]
+__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST", "GUARD_INTEREST"]
 
 # directions
 GCS = 0
@@ -77,7 +77,9 @@ MSG_PARAM_VALUE = ParamValue.MSG_ID
 #: the vehicle's geodetic anchors, for global and relative setpoints (``geodesy.VehicleGeo``)
 GEO_IDS = frozenset((GlobalPositionInt.MSG_ID, GpsGlobalOrigin.MSG_ID, HomePosition.MSG_ID))
 #: message ids from the vehicle that the stages need even without recording
-VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE)) | GEO_IDS
+VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
+#: ... and what the live guard also reads: the anchors (a replay does not read global setpoints yet)
+GUARD_INTEREST = VEHICLE_INTEREST | GEO_IDS
 # Commands after whose acceptance the vehicle may no longer track setpoints (it lands,
 # returns, takes off, changes mode, starts a mission, disarms): the estimator pauses until
 # the next HEARTBEAT shows the mode, instead of reading up to 1 s of a landing as an attack.
@@ -510,7 +512,7 @@ class Guard:
         """The frames of ``VEHICLE_INTEREST`` in a datagram's items, decoded."""
         out = []
         for item in items:
-            if type(item) is not Frame or item.msgid not in VEHICLE_INTEREST:
+            if type(item) is not Frame or item.msgid not in GUARD_INTEREST:
                 continue
             try:
                 msg = decode_global(item) if item.msgid in GLOBAL_DECODERS else decode(item)

@@ -43,7 +43,7 @@ from mavguard.protocol.messages import LocalPositionNed
 
 from .clock import now as clock_now, now_us, seconds
 from .events import SETPOINT_IDS, GcsDatagram, Setpoint, VehicleDatagram
-from .guard import VEHICLE, VEHICLE_INTEREST, Guard
+from .guard import GUARD_INTEREST, VEHICLE, Guard
 
 __all__ = ["Forwarder", "StopFlag", "PIPELINES"]
 
@@ -189,7 +189,7 @@ class Forwarder:
         t_ns = us * 1000
         send = self.gcs.send
         recording = self.recording
-        interest = VEHICLE_INTEREST
+        interest = GUARD_INTEREST
         recv = self.vehicle.recv_one
         for _ in range(self.batch):
             data = recv()
