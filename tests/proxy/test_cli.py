@@ -123,7 +123,7 @@ def test_signal_stops_cleanly_with_valid_recordings(tmp_path, sig, pipeline):
         at_vehicle, at_gcs = [], []
         wait_until(lambda: want <= {decode(f).time_boot_ms for f in _frames(veh, at_vehicle) if f.msgid == 84}
                    and len([f for f in _frames(gcs, at_gcs) if f.sysid == 1 and f.msgid in (0, 30, 32)]) == 201,
-                   15, "the guard to forward every setpoint and every telemetry frame")
+                   15, what="the guard to forward every setpoint and every telemetry frame")
         os.kill(p.pid, sig)
         out, err = p.communicate(timeout=15)
     finally:
