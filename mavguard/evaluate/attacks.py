@@ -232,13 +232,17 @@ def _tracking(trace_a: list, trace_t: list, onset, until) -> dict:
 
 def fly_pair(f: Flight, kind: str, tuning: dict, *, mode: str = "compensate", config: Optional[str] = None,
              gains: Optional[str] = None, plant: Optional[str] = None, model: Optional[dict] = None,
-             keep: Optional[dict] = None) -> dict:
-    """Flight ``f`` with its attack of ``kind`` and without: the per-flight record of the suite."""
+             keep: Optional[dict] = None, attack_plan: Optional[AttackPlan] = None) -> dict:
+    """Flight ``f`` with its attack of ``kind`` and without: the per-flight record of the suite.
+    ``attack_plan``: this attack instead of the one ``plan`` draws (tests, the budget)."""
     from .lockstep import fly
     from .record import Recorder
 
-    model = model or guard_model(config)
-    p = plan(f, kind, **model)
+    if attack_plan is None:
+        p = plan(f, kind, **(model or guard_model(config)))
+    else:
+        p = attack_plan
+        kind = p.kind
     attack = make_attack(p)
     rt, ra = Recorder(), Recorder()
     tr_t, tr_a = [], []
