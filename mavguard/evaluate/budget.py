@@ -33,15 +33,15 @@ from typing import Optional
 
 __all__ = ["run", "search", "attack_flight", "one", "print_table", "FAMILIES", "VARPI", "WINDOW"]
 
-WINDOW = 20.0  # s of attack
+WINDOW = 12.0  # s of attack
 ONSET_INTO_HOVER = 3.0  # s
 VARPI = (0.2, 0.5, 2.0)  # 1/s: the bias rates searched
 FAMILIES = {  # family -> geometric grid of the magnitude (m, m/s)
-    "bias": (0.01, 10.0, 13),
-    "ramp": (0.2, 5.0, 6),
-    "drift": (0.002, 0.2, 8),
+    "bias": (0.01, 10.0, 10),
+    "ramp": (0.2, 5.0, 5),
+    "drift": (0.002, 0.2, 6),
 }
-REFINE = 5
+REFINE = 4
 SIGMA_V_PER_P = 2.5
 
 
@@ -50,7 +50,7 @@ def attack_flight(vehicle: str, autopilot: str, sigma_p: float):
 
     return Flight(index=0, seed=1009, vehicle=vehicle, autopilot=autopilot, duration=40.0, rate=25.0, phase=0.004,
                   altitude=4.0, sigma_p=sigma_p, sigma_v=SIGMA_V_PER_P * sigma_p,
-                  segments=[Segment("enter", 2.0), Segment("hover", ONSET_INTO_HOVER + WINDOW + 5.0)])
+                  segments=[Segment("enter", 2.0), Segment("hover", ONSET_INTO_HOVER + WINDOW + 2.0)])
 
 
 def _attack(family: str, a: float, varpi: Optional[float]):
