@@ -118,6 +118,9 @@ class TelemetrySection:
     sigma_att: float = 0.0
     sigma_rate: float = 0.0
     use_attitude: bool = True
+    # estimate the position and velocity noise from the telemetry (estimation/noise.py,
+    # docs/theory.md section 14); sigma_p / sigma_v above are then the floor
+    estimate_noise: bool = True
 
 
 @dataclass
@@ -579,7 +582,8 @@ class GuardConfig:
                             delivery=c.delivery, rho=c.rho, phi=phi, u_max=c.u_max,
                             latency=c.latency, rate=t.rate, sigma_p=t.sigma_p, sigma_v=t.sigma_v,
                             noise_k=c.noise_k, accel_allowance=np.array(c.accel_allowance),
-                            envelope=self.vehicle_envelope(), model_error=self.model_error())
+                            envelope=self.vehicle_envelope(), model_error=self.model_error(),
+                            estimate_noise=t.estimate_noise)
 
 
 def config_summary(cfg: GuardConfig) -> dict[str, Any]:

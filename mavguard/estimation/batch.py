@@ -15,6 +15,7 @@ samples make a run, the setpoints in force over each step (the queue rule of
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import numpy as np
@@ -118,6 +119,12 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         return k0, e0, True
     key = int(round(dt * 1e6))
     has_att = with_att[k0]
+    nz = engine.noise
+    if nz is not None and not nz.estimated:
+        return k0, e0, True  # the first samples, until the first estimate: step() makes it
+    # the noise estimate is updated after the first sample at or past its time (noise.py):
+    # the run ends before it, and step() makes the update
+    nz_next = nz.next_t - 1e-9 if nz is not None and nz.next_t is not None else math.inf
     # the steps of the run, and for each the setpoint in force over it (the last one
     # sent up to its middle, as step() takes them off the queue) at its start and end
     ne, n_all = len(evt), len(T)
@@ -134,14 +141,14 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
             if e1 < ne and evb[e1] == k:
                 break  # a restart before sample k: step() handles it
         tk = T[k]
-        if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
+        if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att or tk >= nz_next:
             break
         for q in range(e, e1):
             te = evt[q]
             pending.append((t_last if te != te else te, evr[q]))
         mid = t_last + 0.5 * (tk - t_last)  # the arithmetic of step(), to the last bit
         if pending:
-            fwd, pending = take(pending, mid, fwd)
+            fwd, pending = take(pending, mid, fwd, cfg.max_gap)
         gcs = R_all[k]
         starts.append(in_force_or(fwd, gcs_prev))
         ends.append(in_force_or(fwd, gcs))
@@ -207,6 +214,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     else:
         engine.F_ev = Fh[m - 1]
     res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, up, lo, sig)
+    if nz is not None:
+        nz.push_rows(Tr, Xm)
     q = m - 1
     engine.X = Xs[q].copy()
     engine.t, engine.F_hat = float(Tr[q]), Fh[q]
@@ -227,8 +236,12 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     Delta (in Y, in place), and F_hat less nu (13.3).  Returns (F_ev, (Delta, mu and its
     rate bound as rows of 6, the held transient))."""
     mu, P = engine.allowance(Xs, U0, None, dt, engine._peak)  # the run holds no sample whose u_0 the envelope clips
+    wn = engine._w_noise
+    mu = mu + wn[:3]  # the noise's share (section 14), constant over the run
     M6 = np.concatenate([mu, engine.rate_allowance(Xs)], axis=1)
-    D = engine.widening.run(engine._delta, dt, np.vstack([engine._mu[None, :], mu[:-1]]), mu)
+    W9 = np.concatenate([mu, np.broadcast_to(wn[3:], (mu.shape[0], 6))], axis=1)
+    W9p = np.vstack([np.concatenate([engine._mu, wn[3:]])[None, :], W9[:-1]])
+    D = engine.widening.run(engine._delta, dt, W9p, W9)
     ex = OUT["excess"]
     Y[:, ex] -= np.concatenate([D, D], axis=1)
     # nu_j = sum_l sum_i |h_l,i,j| mu_k-l,i   (13.3): the last taps' history, then the run
@@ -236,5 +249,6 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     n_taps = H.shape[0]
     full = np.concatenate([engine._hist[::-1][1:], M6])  # the n_taps - 1 samples before, oldest first
     win = np.lib.stride_tricks.sliding_window_view(full, n_taps, axis=0)  # (m, 6, n_taps), oldest first
-    nu = np.einsum("mil,lij->mj", win[:, :, ::-1], H, optimize=True)
+    newest = np.ascontiguousarray(win[:, :, ::-1].transpose(0, 2, 1)).reshape(win.shape[0], -1)  # (m, taps x 6)
+    nu = newest @ engine._HT
     return shrink(Fh, nu), (D, M6, P)

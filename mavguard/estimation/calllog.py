@@ -27,6 +27,8 @@ restart); ``to_calls(log) == calls`` element for element, to the bit.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Optional
 
@@ -168,14 +170,19 @@ def in_force_or(fwd, gcs):
     return gcs if fwd is None else fwd
 
 
-def take(events: list, t_mid: float, fwd):
+def take(events: list, t_mid: float, fwd, horizon: float = math.inf):
     """The setpoint in force over a step whose middle is ``t_mid``: the last reported of
     those sent up to then (reports come in the order the setpoints were sent), and the
-    rest of the queue."""
+    rest of the queue -- less any stamped more than ``horizon`` after ``t_mid``.  The
+    guard stamps a setpoint with its estimate of the vehicle's time as it sends it, never
+    seconds ahead of the telemetry it has; a stamp that far ahead is from a clock that
+    went back under it (a reboot, a log edited), and would stay queued, and be scanned
+    at every step, for ever."""
     keep = []
+    late = t_mid + horizon
     for te, f in events:
         if te <= t_mid:
             fwd = f
-        else:
+        elif te <= late:
             keep.append((te, f))
     return fwd, keep

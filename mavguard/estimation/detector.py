@@ -125,7 +125,22 @@ class Detector:
     def __init__(self, config: DetectorConfig | None = None, sigma_p: float = 0.0, rate: float = 50.0,
                  kp_min: float | None = None):
         self.cfg = config or DetectorConfig()
+        self._rate, self._kp_min = rate, kp_min
+        self.set_noise(sigma_p)
+        # False while the noise the thresholds need is not known yet (the engine estimates
+        # it from the telemetry, section 14): no verdict until it is
+        self.ready = True
         c = self.cfg
+        self._attack = Persistent(c.t_on, c.t_off)
+        self._uio = Persistent(c.t_on, c.t_off)
+        self._track = Persistent(c.t_on, c.t_off)
+        self._gains: dict = {}
+        self.reset()
+
+    def set_noise(self, sigma_p: float) -> None:
+        """The thresholds for position noise ``sigma_p`` (the module doc, Noise): at
+        construction, and again when the engine's estimate of the noise changes."""
+        c, rate, kp_min = self.cfg, self._rate, self._kp_min
         eps = noise_threshold(c.eps, sigma_p, 1.0 / rate, c.tau)
         if c.f_eps is not None:
             f = float(c.f_eps)
@@ -134,11 +149,6 @@ class Detector:
         self.thresholds = {"eps": eps,
                            "eps_x": noise_threshold(c.eps_x, sigma_p, 1.0 / rate, c.tau),
                            "r": c.r_threshold, "f": f}
-        self._attack = Persistent(c.t_on, c.t_off)
-        self._uio = Persistent(c.t_on, c.t_off)
-        self._track = Persistent(c.t_on, c.t_off)
-        self._gains: dict = {}
-        self.reset()
 
     def reset(self) -> None:
         self._attack.reset()
@@ -158,7 +168,7 @@ class Detector:
     @property
     def armed(self) -> bool:
         """Past the warm-up: verdicts (and compensation) may start."""
-        return self.elapsed >= self.cfg.warmup - 1e-9
+        return self.ready and self.elapsed >= self.cfg.warmup - 1e-9
 
     def _filter_gains(self, dt: float, rows: bool) -> tuple:
         """k = 1 - exp(-dt / tau), a = 1 - k, and for rows the block weights of ``ema``."""
@@ -216,7 +226,7 @@ class Detector:
         """One sample's verdict from its conditions (``conditions``): the warm-up, the
         persistence of each condition, the flag, and ``compensated``."""
         self.elapsed += dt
-        if self.elapsed < self.cfg.warmup - 1e-9:  # not armed
+        if self.elapsed < self.cfg.warmup - 1e-9 or not self.ready:  # not armed
             return self.flag
         self.evidence = evidence
         self.attack = self._attack.update(dt, evidence)

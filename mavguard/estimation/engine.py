@@ -63,6 +63,7 @@ from .outputs import Output, RunResult  # noqa: F401 - re-exported: Engine's res
 from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
+from .noise import NoiseEstimate
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -102,6 +103,9 @@ class EngineConfig:
     # the model's own error on a transient (validity.py, docs/theory.md section 13);
     # the default, all zero, is the paper's exact model
     model_error: ModelError = field(default_factory=ModelError)
+    # estimate the telemetry's noise from the telemetry (noise.py, docs/theory.md section
+    # 14): the thresholds follow max(configured, estimated); off: the configured noise only
+    estimate_noise: bool = False
 
     def __post_init__(self):
         if self.compensation not in COMPENSATION:
@@ -158,7 +162,13 @@ class Engine:
         self.sys.output_map(self._aud_gainT, self._engages)
         # the allowance for the model's own error (validity.py): the interval bounds'
         # widening Delta and the bound nu on F_hat's spurious part
-        self.err = config.model_error if config.model_error.active else None
+        self.err = config.model_error if (config.model_error.active or config.estimate_noise) else None
+        self.noise = NoiseEstimate(config.rate) if config.estimate_noise else None
+        if self.noise is not None:
+            self.detector.ready = False  # until the first estimate of the noise
+        self._n_now = self.n_bar.copy()  # the noise bound in force (configured, or estimated: section 14)
+        self._w_noise = np.zeros(9)  # the widening's input for the noise beyond the configured
+        self.sigma_in_force = (config.sigma_p, config.sigma_v)
         if self.err is not None:
             self.widening = Widening(self.interval.Psi)
             self._H = spurious_taps(config)  # |h| (13.3), taps x input axis x output axis
@@ -249,7 +259,7 @@ class Engine:
     def _in_force(self, t_mid: float) -> Optional[Reference]:
         """Take the setpoints sent up to ``t_mid`` off the queue: the latest is in force."""
         if self._events:
-            self.fwd, self._events = take(self._events, t_mid, self.fwd)
+            self.fwd, self._events = take(self._events, t_mid, self.fwd, self.cfg.max_gap)
         return self.fwd
 
     # -- one telemetry sample ----------------------------------------------------
@@ -257,6 +267,10 @@ class Engine:
         self.t = None
         self.F_hat = np.zeros(3)
         self._reset_validity()
+        if self.noise is not None:
+            self.noise.forget_samples()  # the estimate stays: the same sensors
+            if self._w_noise.any():
+                self._delta = self.widening.jump(self._w_noise)  # and so does its widening
         self.comp.reset()
         self.detector.reset()
         self.restarts += 1
@@ -304,8 +318,11 @@ class Engine:
         else:
             # the model's own error bound (13.1) widens the bounds (13.2) and discounts F_hat (13.3)
             mu, self._peak = self.allowance(X, u_0, s_0, dt, self._peak if dt > 0 else None)
+            mu = mu + self._w_noise[:3]  # the noise's share of the expectation's error (kp dn_p + kv dn_v)
             if dt > 0:
-                self._delta = self.widening.step(self._delta, dt, self._mu, mu)
+                q = self._w_noise[3:]
+                self._delta = self.widening.step(self._delta, dt, np.concatenate((self._mu, q)),
+                                                 np.concatenate((mu, q)))
                 self._hist[1:] = self._hist[:-1]
             else:
                 self._hist = np.zeros((self._H.shape[0], 6))
@@ -321,6 +338,11 @@ class Engine:
         e_p = position_error(x, rt)
         flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p, self.F_ev)
         out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r, up, lo, sigma, restarted)
+        nz = self.noise
+        if nz is not None:
+            nz.push(t, x)
+            if nz.due(t) and nz.update(t):
+                self.set_noise(nz.sigma_p, nz.sigma_v)
         self.last = out
         return out
 
@@ -333,6 +355,27 @@ class Engine:
         a0 = lag_output(X[..., self.sys.s_lr], u_0, self.sys.ClT, self.sys.DlT)
         P = held(self.err, dt, peak, transient(self.err, u_0, a0, s_0))
         return P + coupling(self.err, u_0, a0), P
+
+    def set_noise(self, sigma_p: float, sigma_v: float) -> None:
+        """The telemetry noise in force: max(configured, ``sigma_*``) (section 14).  The noise
+        bound n_bar(t) = noise_k sigma widens the interval bounds by what exceeds the
+        configured one: its share of the expectation's error kp dn_p + kv dn_v (through B)
+        and |L| dn (the observer's output injection), through the widening's own system;
+        a rise is taken at once at its steady value, -Psi^-1 Bw dw.  The detector's
+        thresholds follow (Detector.set_noise)."""
+        cfg = self.cfg
+        sp, sv = max(cfg.sigma_p, sigma_p), max(cfg.sigma_v, sigma_v)
+        n_now = cfg.noise_k * np.concatenate([np.full(3, sp), np.full(3, sv)])
+        dn = n_now - self.n_bar
+        m = self.model
+        w = np.concatenate([m.kp * dn[:3] + m.kv * dn[3:], np.abs(self.interval.L) @ dn])
+        step = w - self._w_noise
+        if np.all(step >= 0) and step.any():
+            self._delta = self._delta + self.widening.jump(step)
+        self._w_noise, self._n_now = w, n_now
+        self.sigma_in_force = (sp, sv)
+        self.detector.set_noise(sp)
+        self.detector.ready = True
 
     def rate_allowance(self, X):
         """The bound on the error of the acceleration's rate: d_lag times the rate of the
@@ -353,7 +396,7 @@ class Engine:
         error explains, the evidence the detector and the engagement read."""
         det, comp = self.detector, self.comp
         F_hat, x_tilde = Y[..., _F], Y[..., _XT]
-        r = interval_residual(Y[..., _EX], self.n_bar)  # Property 4
+        r = interval_residual(Y[..., _EX], self._n_now)  # Property 4
         one = x.ndim == 1
         if one:
             r = float(r)
@@ -437,7 +480,8 @@ def spurious_response(config: EngineConfig, seconds: float = 4.0, channel: str =
     g = 9.80665
     out = np.zeros((n + 1, 3, 3))
     for i in range(3):
-        eng = Engine(replace(config, compensation="none", model_error=ModelError(), envelope=None))
+        eng = Engine(replace(config, compensation="none", model_error=ModelError(), envelope=None,
+                             estimate_noise=False))
         for k in range(warm + n + 1):
             q = k - warm  # the pulse's sample
             e = amp if q == 0 else 0.0

@@ -113,12 +113,15 @@ def held(err: ModelError, dt: float, prev, x: np.ndarray) -> np.ndarray:
 
 
 class Widening:
-    """Delta' = Psi Delta + B mu, sampled exactly with a first-order hold on mu: the
-    interval bounds' widening (13.2).  e^{Psi h} and the hold integrals are elementwise
-    >= 0 for a Metzler Psi, so Delta stays >= 0 from Delta(0) = 0."""
+    """Delta' = Psi Delta + B mu + q, sampled exactly with a first-order hold on the
+    inputs w = [mu; q] (3 + 6): the interval bounds' widening (13.2), mu the acceleration
+    error's bound, q the noise's share beyond the configured noise (|L| dn, section 14).
+    e^{Psi h} and the hold integrals are elementwise >= 0 for a Metzler Psi, so Delta
+    stays >= 0 from Delta(0) = 0 for inputs >= 0."""
 
     def __init__(self, Psi: np.ndarray):
         self.Psi = np.asarray(Psi, float)
+        self.Bw = np.hstack([B, np.eye(6)])
         self._cache: dict[int, tuple] = {}
 
     def discrete(self, dt: float) -> tuple:
@@ -126,10 +129,10 @@ class Widening:
         hit = self._cache.get(key)
         if hit is None:
             h = key * 1e-6
-            n, m = 6, 3
+            n, m = 6, 9
             z = np.zeros((n + 2 * m, n + 2 * m))
             z[:n, :n] = self.Psi * h
-            z[:n, n:n + m] = B * h
+            z[:n, n:n + m] = self.Bw * h
             z[n:n + m, n + m:] = np.eye(m)
             e = expm(z)
             phi, g0, g1 = e[:n, :n], e[:n, n:n + m], e[:n, n + m:]
@@ -139,6 +142,11 @@ class Widening:
                 self._cache.clear()
             self._cache[key] = hit
         return hit
+
+    def jump(self, dw: np.ndarray) -> np.ndarray:
+        """The steady widening an input step dw >= 0 adds, -Psi^-1 Bw dw (>= 0: -Psi^-1 >= 0
+        for a Metzler Hurwitz Psi): taken at once when the noise estimate rises."""
+        return -np.linalg.solve(self.Psi, self.Bw @ dw)
 
     def step(self, delta: np.ndarray, dt: float, mu0: np.ndarray, mu1: np.ndarray) -> np.ndarray:
         phiT, g0T, g1T = self.discrete(dt)

@@ -33,17 +33,23 @@ CONFIGS = {
     "lagaware-ismsc": (RIGID_BODY, "ismsc"),
     "lagaware-estimate": (RIGID_BODY, "estimate"),
     # the model-error allowance (validity.py) on: the bounds' widening and F_hat's discount
-    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", ModelError(lag=0.3, sat=0.3, coupling=True, memory=0.2)),
-    "rao-monitor-validity": (POINT_MASS, "none", ModelError(lag=0.3, sat=0.3, coupling=True)),
+    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True,
+                                                                                  memory=0.2)}),
+    "rao-monitor-validity": (POINT_MASS, "none", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True)}),
+    # the noise estimated from the telemetry (noise.py) on noisy samples: the thresholds move
+    "lagaware-ismsc-noise": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, memory=0.2),
+                                                   "estimate_noise": True}),
+    "rao-monitor-noise": (POINT_MASS, "none", {"estimate_noise": True}),
 }
+NOISY = {"lagaware-ismsc-noise": (0.03, 0.06), "rao-monitor-noise": (0.02, 0.05)}
 
 
 def _config(name):
-    guard, compensation, *err = CONFIGS[name]
+    guard, compensation, *over = CONFIGS[name]
     cfg = guard.engine_config(GAINS, compensation=compensation)
-    if err:
+    if over:
         from dataclasses import replace
-        cfg = replace(cfg, model_error=err[0])
+        cfg = replace(cfg, **{"model_error": ModelError(), "estimate_noise": False, **over[0]})
     return cfg, compensation
 
 
@@ -67,7 +73,7 @@ def _attitude(acc, prev, h, g=9.80665):
     return roll, pitch, 0.0, (roll - prev[0]) / h, (pitch - prev[1]) / h, 0.0
 
 
-def random_flight(seed: int, cfg, n: int = 600):
+def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
     """A closed loop the live engine (``step``) flies, its calls recorded: a double
     integrator whose achieved acceleration lags Eq. 5 on what the guard forwarded (the
     configured lag, clipped by the envelope), plus attacks and AUDs that start and stop.
@@ -122,8 +128,9 @@ def random_flight(seed: int, cfg, n: int = 600):
             calls.append(None)  # the guard restarted the estimator (a pause)
             eng.restart()
         for _ in range(2 if 0.975 < u <= 0.98 else 1):  # sometimes a duplicate sample
-            calls.append((t, tuple(x[:3]), tuple(x[3:]), ref, use))
-            outs.append(eng.step(t, x[:3], x[3:], ref, use))
+            xs = x + np.concatenate([rng.normal(0.0, noise[0], 3), rng.normal(0.0, noise[1], 3)]) if noise[0] else x
+            calls.append((t, tuple(xs[:3]), tuple(xs[3:]), ref, use))
+            outs.append(eng.step(t, xs[:3], xs[3:], ref, use))
         # the setpoints sent until the next sample: none, one or several, reported with
         # their time sent, or with none (right after the last sample)
         for j in range(int(rng.integers(0, 3))):
@@ -146,7 +153,7 @@ def _close(a, b, name, k):
 @pytest.mark.parametrize("seed", [1, 2])
 def test_batch_path_equals_step(name, seed):
     cfg, compensation = _config(name)
-    calls, seq = random_flight(seed, cfg)
+    calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)))
     res = Engine(_config(name)[0]).run_log(CallLog.from_calls(calls))
     fast = res.outputs()
     assert len(fast) == len(seq)
@@ -196,8 +203,18 @@ def test_the_validity_configurations_exercise_the_allowance():
     from dataclasses import replace
     cfg, _ = _config("lagaware-ismsc-validity")
     calls, seq = random_flight(1, cfg)
-    _, plain = random_flight(1, replace(cfg, model_error=ModelError()))
+    _, plain = random_flight(1, replace(cfg, model_error=ModelError(), estimate_noise=False))
     wider = [np.max(a.upper - b.upper) for a, b in zip(seq, plain) if a.t == b.t]
     assert max(wider) > 1e-3
     assert all(np.all(a.upper - a.lower >= b.upper - b.lower - 1e-9) for a, b in zip(seq, plain)
                if a.t == b.t and not a.restarted)
+
+
+def test_the_noise_configurations_exercise_the_estimate():
+    """The noisy configurations above change the noise in force during their flights."""
+    for name in NOISY:
+        cfg, _ = _config(name)
+        calls, _ = random_flight(1, cfg, noise=NOISY[name])
+        eng = Engine(_config(name)[0])
+        eng.run_log(CallLog.from_calls(calls))
+        assert eng.sigma_in_force[0] > 0.5 * NOISY[name][0], name

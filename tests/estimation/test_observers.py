@@ -163,7 +163,14 @@ def test_the_engine_runs_the_same_observers_as_the_reference_implementations():
 
     from .helpers import POINT_MASS
 
-    cfg = POINT_MASS.engine_config(GAINS, compensation="none")
+    from dataclasses import replace
+
+    from mavguard.estimation.validity import ModelError
+
+    # the paper's exact model: without the allowance for the model's own error and the
+    # noise estimate, which widen the engine's bounds beyond the reference classes'
+    cfg = replace(POINT_MASS.engine_config(GAINS, compensation="none"), model_error=ModelError(),
+                  estimate_noise=False)
     engine = Engine(cfg)
     uio, rao = UIO(**GAINS["uio"]), RAO(**GAINS["rao"])
     iv = IntervalObserver(GAINS["interval"]["Psi"], D, MODEL.dd_lower, MODEL.dd_upper,
