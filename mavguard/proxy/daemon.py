@@ -50,7 +50,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "udpin:HOST:PORT for a vehicle that sends to us, tcp:HOST:PORT to a TCP server "
                         "(SITL: tcp:127.0.0.1:5760), tcpin:HOST:PORT, or serial:DEVICE:BAUD "
                         "(serial:/dev/ttyACM0:921600)")
-    p.add_argument("--config", metavar="FILE", help="guard configuration (default: configs/guard.toml)")
+    p.add_argument("--config", metavar="FILE",
+                   help="guard configuration (default: configs/guard.toml); its [link], [envelope] and "
+                        "[filter] sections set the link policy: which GCS is trusted (default: the first "
+                        "peer; others get nothing), the setpoint envelope, mavlink-router's filters, a rate "
+                        "limit (docs/security.md)")
     p.add_argument("--gains", metavar="FILE", help="gains file (default: configs/gains/default.json)")
     p.add_argument("--mode", choices=("monitor", "compensate"), default="monitor",
                    help="monitor: detect and alert, forward setpoints unchanged; compensate: after "
