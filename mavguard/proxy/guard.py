@@ -146,6 +146,10 @@ class Guard:
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         self.vehicles: dict[int, VehicleState] = {}
         self._hooks = {h: [getattr(s, h) for s in self.stages if hasattr(s, h)] for h in HOOKS}
+        for h, fns in self._hooks.items():
+            bad = [type(s).__name__ for s in self.stages if hasattr(s, h) and not callable(getattr(s, h))]
+            if bad:  # a stage's attribute named like a hook would be called on every event
+                raise TypeError(f"stage {', '.join(bad)}: attribute {h!r} is a hook name but not callable")
         #: ``fn(v, reason) -> bool`` (newly failed open) of the stages that keep fail-open state
         self.on_fail_open: list = []
         #: ``fn(direction, msg) -> msg | None`` run on every message the guard originates, before

@@ -377,7 +377,8 @@ class SigningStage:
                  interval: float = 10.0, report_interval: float = 5.0, key_source: Optional[str] = None):
         self.gcs_gate = gcs_gate
         self.vehicle_gate = vehicle_gate
-        self.state = state
+        # not "state": the guard calls a stage's attribute of a hook's name on every sample
+        self.timestamps = state
         self.interval = interval
         self.report_interval = report_interval
         self.key_source = key_source
@@ -404,7 +405,7 @@ class SigningStage:
         return max(vals)
 
     def save(self) -> None:
-        st = self.state
+        st = self.timestamps
         if st is None:
             return
         if not st.save(self.timestamp()) and not self._save_warned and self.guard is not None:
@@ -420,12 +421,12 @@ class SigningStage:
                 "streams": gg.streams, "forwarded_verified": gg.counts.forwarded,
                 "signed_on_behalf": gg.counts.signed_on_behalf,
                 "dropped_from_gcs": dict(gg.counts.dropped), "dropped_from_vehicle": dict(vg.counts.dropped),
-                "timestamp": self.timestamp(), "state_file": None if self.state is None else self.state.path,
-                "state_saved": None if self.state is None else self.state.saved}
+                "timestamp": self.timestamp(), "state_file": None if self.timestamps is None else self.timestamps.path,
+                "state_saved": None if self.timestamps is None else self.timestamps.saved}
 
     # -- hooks ------------------------------------------------------------------------------
     def tick(self, now: float) -> None:
-        if self.state is not None:
+        if self.timestamps is not None:
             if self._next_save is None:
                 self._next_save = now + self.interval
             elif now >= self._next_save:
