@@ -103,18 +103,23 @@ def _one(job: tuple) -> tuple:
 
 
 def pool_map(fn, jobs: list, workers: int, progress=None) -> list:
-    """``fn`` over ``jobs`` in ``workers`` forked processes (1: here), results in job order.
-    Each job must depend on itself alone, so the results do not depend on ``workers``."""
+    """``fn`` over ``jobs`` in ``workers`` processes (1: here), results in job order: through
+    ``mavguard.fleet.run_many`` (dask) when it is there, else forked processes.  Each job
+    must depend on itself alone, so the results do not depend on ``workers``."""
     out: list = []
-    try:  # a colleague's reusable parallel map, when the project has it
-        from mavguard import fleet  # type: ignore[attr-defined]
+    try:
+        from mavguard import fleet
     except ImportError:
         fleet = None
-    if workers > 1 and len(jobs) > 1 and fleet is not None and hasattr(fleet, "map"):
-        for res in fleet.map(fn, jobs, workers=workers):
-            out.append(res)
-            if progress:
+    if workers > 1 and len(jobs) > 1 and fleet is not None and fleet.have_dask():
+        def tick(done: int, total: int) -> None:
+            while progress is not None and progress.done < done:
                 progress.step()
+
+        for o in fleet.run_many(fn, jobs, workers=workers, progress=tick):
+            if o.error is not None:
+                raise RuntimeError(f"flight {o.index}: {o.error}\n{o.traceback or ''}")
+            out.append(o.value)
         return out
     if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
