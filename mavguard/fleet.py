@@ -224,6 +224,12 @@ def run_many(fn: Callable[[Any], Any], items: Iterable, workers: int = 1, schedu
         return _map(client, fn, items, progress)
 
 
+#: the local workers' dask configuration (a nanny hands its configuration to its worker):
+#: no statistical profiler, which samples the running job's stack every 10 ms for a
+#: dashboard nobody opens here (distributed.yaml, distributed.worker.profile)
+_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
+
+
 class _pool:
     """A distributed Client: on a LocalCluster of ``workers`` processes, or on ``scheduler``."""
 
@@ -237,8 +243,12 @@ class _pool:
         if self.scheduler is None:
             # processes (the guard pass is pure Python: threads would share one GIL), one
             # thread each; no dashboard (no port 8787, no bokeh), only the loopback interface
-            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
+            import dask
+
+            with dask.config.set(_WORKER_CONFIG):
+                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                            host="127.0.0.1", dashboard_address=None,
+                                            silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
             return self.client
         try:
