@@ -32,14 +32,14 @@ OTHER = bytes(32)
 T0 = mavlink_timestamp()
 
 
-def pymav(key=KEY, link_id=0, sysid=255, compid=190, ts=T0):
+def pymav(key=KEY, link_id=0, sysid=255, compid=190, ts=None):
     """A pymavlink end with signing set up (mavutil.setup_signing's fields)."""
     mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
     if key is not None:
         mav.signing.secret_key = key
         mav.signing.sign_outgoing = True
         mav.signing.link_id = link_id
-        mav.signing.timestamp = ts
+        mav.signing.timestamp = mavlink_timestamp() if ts is None else ts
     return mav
 
 
@@ -184,8 +184,9 @@ def test_old_new_stream_is_refused_and_streams_are_per_link_id():
     """The spec's stream is (link id, sysid, compid): two GCS links interleave without
     tripping each other's replay check; a replay on one is refused on that one only."""
     gate = GcsGate(KEY)
-    a = pymav(link_id=0, ts=T0)
-    b = pymav(link_id=7, ts=T0 - 30 * TICKS_PER_SECOND)  # a slower clock, within a minute
+    now = mavlink_timestamp()  # the gate compares new streams with the wall clock: not T0 (import time)
+    a = pymav(link_id=0, ts=now)
+    b = pymav(link_id=7, ts=now - 30 * TICKS_PER_SECOND)  # a slower clock, within a minute
     fa = [setpoint(a, i) for i in range(20)]
     fb = [setpoint(b, i) for i in range(20)]
     for x, y in zip(fa, fb):
@@ -193,7 +194,7 @@ def test_old_new_stream_is_refused_and_streams_are_per_link_id():
     assert gate.streams == 2
     assert gate(fa[-1]) is None and gate(fb[-1]) is None
     assert gate.counts.dropped["replayed"] == 2
-    c = pymav(link_id=9, ts=T0 - 120 * TICKS_PER_SECOND)  # a new stream two minutes behind
+    c = pymav(link_id=9, ts=now - 120 * TICKS_PER_SECOND)  # a new stream two minutes behind
     assert gate(setpoint(c)) is None and gate.counts.dropped["old_timestamp"] == 1
     assert gate(setpoint(a)) is not None  # stream a goes on
 
