@@ -93,6 +93,9 @@ class VehicleSection:
     # lag), the vertical coupling term; 0, 0 turns the allowance off (the paper's exact model)
     lag_error: float = 0.6
     sat_error: float = 0.6
+    # d_rate: the error of the acceleration's rate, relative to the rate of the lagged
+    # command, held (1.1: the measured need was 1.02 over the same maneuvers; section 13)
+    rate_error: float = 1.1
     lag_memory: Optional[float] = None
     coupling: bool = True
     # how the thrust follows a tilt-limited demand (model.Envelope): "vertical" (PX4,
@@ -540,7 +543,7 @@ class GuardConfig:
         if memory is None:
             lagged = [(w, z) for w, z in zip(v.lag_wn, v.lag_zeta) if w > 0]
             memory = max(2.0 / (z * w) for w, z in lagged) if lagged else 0.0
-        return ModelError(lag=v.lag_error, sat=v.sat_error, coupling=v.coupling, memory=memory)
+        return ModelError(lag=v.lag_error, sat=v.sat_error, coupling=v.coupling, memory=memory, rate=v.rate_error)
 
     def lag_aware_design(self) -> LagAwareDesign:
         """The lag-aware filter's intensities.  The process intensities in the file are

@@ -204,12 +204,13 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
     up, lo = Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo]
     if val is not None:
-        D, M6, P = val
+        D, M6, P, PR = val
         up, lo = up + D[:m], lo - D[:m]
         n_taps = engine._hist.shape[0]
         hist = np.concatenate([engine._hist[::-1], M6[:m]])  # oldest first
         engine._hist = np.ascontiguousarray(hist[-n_taps:][::-1])
         engine._delta, engine._mu, engine._peak = D[m - 1].copy(), M6[m - 1, :3].copy(), P[m - 1].copy()
+        engine._peak_rate = PR[m - 1].copy()
         engine.F_ev = Fev[m - 1]
     else:
         engine.F_ev = Fh[m - 1]
@@ -238,7 +239,8 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     mu, P = engine.allowance(Xs, U0, None, dt, engine._peak)  # the run holds no sample whose u_0 the envelope clips
     wn = engine._w_noise
     mu = mu + wn[:3]  # the noise's share (section 14), constant over the run
-    M6 = np.concatenate([mu, engine.rate_allowance(Xs)], axis=1)
+    rate, PR = engine.rate_allowance(Xs, dt, engine._peak_rate)
+    M6 = np.concatenate([mu, rate], axis=1)
     W9 = np.concatenate([mu, np.broadcast_to(wn[3:], (mu.shape[0], 6))], axis=1)
     W9p = np.vstack([np.concatenate([engine._mu, wn[3:]])[None, :], W9[:-1]])
     D = engine.widening.run(engine._delta, dt, W9p, W9)
@@ -251,4 +253,4 @@ def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
     win = np.lib.stride_tricks.sliding_window_view(full, n_taps, axis=0)  # (m, 6, n_taps), oldest first
     newest = np.ascontiguousarray(win[:, :, ::-1].transpose(0, 2, 1)).reshape(win.shape[0], -1)  # (m, taps x 6)
     nu = newest @ engine._HT
-    return shrink(Fh, nu), (D, M6, P)
+    return shrink(Fh, nu), (D, M6, P, PR)

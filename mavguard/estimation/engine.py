@@ -191,6 +191,7 @@ class Engine:
         self._hist = None  # mu at the last samples, newest first, for the bound nu on F_hat's spurious part (13.3)
         self._mu = None  # the allowance (13.1) at the last sample
         self._peak = None  # the transient's size, held (validity.held)
+        self._peak_rate = None  # and the size of its rate
         self.F_ev = np.zeros(3)  # F_hat less what the model's error explains: the evidence
 
     @property
@@ -327,7 +328,8 @@ class Engine:
             else:
                 self._hist = np.zeros((self._H.shape[0], 6))
             self._hist[0, :3] = mu
-            self._hist[0, 3:] = self.rate_allowance(X)
+            rate, self._peak_rate = self.rate_allowance(X, dt, self._peak_rate if dt > 0 else None)
+            self._hist[0, 3:] = rate
             self._mu = mu
             d = self._delta
             Y[_EX] -= np.concatenate((d, d))
@@ -377,15 +379,17 @@ class Engine:
         self.detector.set_noise(sp)
         self.detector.ready = True
 
-    def rate_allowance(self, X):
-        """The bound on the error of the acceleration's rate: d_lag times the rate of the
-        GCS's command through the lag (its lag states' second component), on the lagged
-        axes, which ATTITUDE's body rates measure (13.3)."""
-        out = np.zeros(X.shape[:-1] + (3,))
+    def rate_allowance(self, X, dt, peak):
+        """The bound on the error of the acceleration's rate, and its held size: d_rate
+        times the rate of the GCS's command through the lag (its lag states' second
+        component), held like the transient (``validity.held``), on the lagged horizontal
+        axes, whose rate ATTITUDE's body rates measure (13.3)."""
+        x = np.zeros(X.shape[:-1] + (3,))
         lr = X[..., self.sys.s_lr]
         for j, i in enumerate(self.sys.lagged):
-            out[..., i] = self.err.lag * np.abs(lr[..., 2 * j + 1])
-        return out
+            x[..., i] = np.abs(lr[..., 2 * j + 1])
+        P = held(self.err, dt, peak, x)
+        return self.err.rate * P, P
 
     def conclude(self, dt: float, dts, x, X, Y, e_p, F_ev) -> tuple:
         """The detector and the compensation after the stacked system has advanced (X the

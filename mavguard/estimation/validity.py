@@ -64,10 +64,11 @@ class ModelError:
     sat: float = 0.0  # d_sat: |e_a| <= sat |s| where the envelope clips
     coupling: bool = False  # the vertical second-order term of a tilting thrust
     memory: float = 0.0  # tau_m: the transient's size is held, decaying with this time constant [s]
+    rate: float = 0.0  # d_rate: the acceleration's rate (ATTITUDE's body rates) is off by <= rate |a_0'| (held)
 
     @property
     def active(self) -> bool:
-        return self.lag > 0 or self.sat > 0 or self.coupling
+        return self.lag > 0 or self.sat > 0 or self.coupling or self.rate > 0
 
 
 def transient(err: ModelError, u0: np.ndarray, a0: np.ndarray, s0) -> np.ndarray:

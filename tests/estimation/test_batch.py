@@ -33,11 +33,11 @@ CONFIGS = {
     "lagaware-ismsc": (RIGID_BODY, "ismsc"),
     "lagaware-estimate": (RIGID_BODY, "estimate"),
     # the model-error allowance (validity.py) on: the bounds' widening and F_hat's discount
-    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True,
+    "lagaware-ismsc-validity": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True, rate=0.5,
                                                                                   memory=0.2)}),
     "rao-monitor-validity": (POINT_MASS, "none", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True)}),
     # the noise estimated from the telemetry (noise.py) on noisy samples: the thresholds move
-    "lagaware-ismsc-noise": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, memory=0.2),
+    "lagaware-ismsc-noise": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, memory=0.2, rate=0.5),
                                                    "estimate_noise": True}),
     "rao-monitor-noise": (POINT_MASS, "none", {"estimate_noise": True}),
 }
