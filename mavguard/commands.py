@@ -194,8 +194,9 @@ def add_identify(sub):
                        description="Step the commanded acceleration of the mock's plant on each axis, fit "
                                    "a second-order lag to the achieved acceleration, and print the "
                                    "[vehicle] lag_wn / lag_zeta for the guard configuration.")
-    i.add_argument("--plant", choices=("point-mass", "rigid-body"), default="rigid-body",
-                   help="the plant to identify (default rigid-body)")
+    i.add_argument("--plant", choices=("point-mass", "rigid-body", "px4", "arducopter"), default="rigid-body",
+                   help="the mock's plant to identify: the paper's point mass or rigid body, or the stock "
+                        "PX4 v1.14 / ArduCopter 4.5 controller on its airframe (default rigid-body)")
     i.add_argument("--step", type=positive(float), default=0.5, metavar="M_S2",
                    help="acceleration step size (default 0.5 m/s^2)")
     i.set_defaults(func=_cmd_identify)
