@@ -180,7 +180,7 @@ def test_user_mistakes_are_one_line(argv, msg, capsys):
 
 
 @pytest.mark.parametrize("argv", [["--flights", "0"], ["--workers", "-1"], ["--noise", "loud"],
-                                  ["--suite", "attacks"]])
+                                  ["--suite", "sabotage"]])
 def test_bad_option_values_are_usage_errors(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["evaluate", *argv])

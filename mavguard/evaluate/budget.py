@@ -137,7 +137,7 @@ def _noise_config(base: Optional[str], sigma_p: float, into: Path) -> Optional[s
 
 
 def run(vehicles: list, sigmas: list, args) -> dict:
-    from .cli import _Progress, pool_map
+    from .common import _Progress, pool_map
 
     tasks = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -170,7 +170,7 @@ def run(vehicles: list, sigmas: list, args) -> dict:
 
 
 def print_table(doc: dict) -> None:
-    from .cli import _table
+    from .common import _table
 
     print(f"mavguard evaluate --suite budget: hover, attack along x for {doc['window_s']:g} s, guard {doc['mode']} "
           f"(told the noise); deviation = true distance from the GCS's position [m]")

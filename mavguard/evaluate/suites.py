@@ -14,7 +14,7 @@ from typing import Optional
 
 from mavguard.options import UserError, write_json
 
-from .cli import BASELINE_TUNING, VEHICLES, MIN_DURATION, _Progress, _table, check_writable, pool_map
+from .common import BASELINE_TUNING, MIN_DURATION, VEHICLES, _Progress, _table, check_writable, pool_map
 
 __all__ = ["run_attacks", "run_budget", "write_baseline_tuning", "attack_document", "tuning_path"]
 
@@ -172,7 +172,7 @@ def print_attacks(doc: dict) -> None:
 
 def write_baseline_tuning(args, results: dict) -> None:
     from .baselines import TuningError, tune, write_tuning
-    from .cli import figures
+    from .common import figures
 
     recs, records = [], []
     for r in results.values():
