@@ -29,7 +29,6 @@ from mavguard.proxy.linksec import (
 
 KEY = bytes(range(32))
 OTHER = bytes(32)
-T0 = mavlink_timestamp()
 
 
 def pymav(key=KEY, link_id=0, sysid=255, compid=190, ts=None):
@@ -49,7 +48,7 @@ def setpoint(mav, x=1.0):
 
 
 def setup_signing_frame(mav, key=b"\x5a" * 32):
-    return M.MAVLink_setup_signing_message(1, 1, list(key), T0).pack(mav)
+    return M.MAVLink_setup_signing_message(1, 1, list(key), mavlink_timestamp()).pack(mav)
 
 
 # -- the key ------------------------------------------------------------------------------
@@ -118,7 +117,7 @@ def test_restarted_guard_signs_above_its_previous_timestamps(tmp_path):
     from mavguard.proxy.linksec import SigningStage
 
     path = str(tmp_path / "state")
-    clock1 = [T0 + 3600 * TICKS_PER_SECOND]
+    clock1 = [mavlink_timestamp() + 3600 * TICKS_PER_SECOND]
     receiver = pymav(key=KEY)  # the vehicle: pymavlink's check_signature keeps (link, sys, comp) streams
 
     def run(start, clock, n, crash):
@@ -142,7 +141,7 @@ def test_restarted_guard_signs_above_its_previous_timestamps(tmp_path):
 
     st = SigningState(path)
     first = run(start_timestamp(st.load(), 10.0, clock1[0]), clock1, 200, crash=True)  # saved at start only
-    clock2 = [T0]  # an hour behind run 1's clock
+    clock2 = [mavlink_timestamp()]  # an hour behind run 1's clock
     second = run(start_timestamp(SigningState(path).load(), 10.0, clock2[0]), clock2, 200, crash=False)
     assert min(second) > max(first)
     assert receiver.signing.badsig_count == 0 and receiver.signing.goodsig_count == 400
@@ -184,7 +183,7 @@ def test_old_new_stream_is_refused_and_streams_are_per_link_id():
     """The spec's stream is (link id, sysid, compid): two GCS links interleave without
     tripping each other's replay check; a replay on one is refused on that one only."""
     gate = GcsGate(KEY)
-    now = mavlink_timestamp()  # the gate compares new streams with the wall clock: not T0 (import time)
+    now = mavlink_timestamp()  # the gate compares new streams with the wall clock: not mavlink_timestamp() (import time)
     a = pymav(link_id=0, ts=now)
     b = pymav(link_id=7, ts=now - 30 * TICKS_PER_SECOND)  # a slower clock, within a minute
     fa = [setpoint(a, i) for i in range(20)]
@@ -219,7 +218,7 @@ def test_unknown_link_ids_are_dropped_when_the_config_lists_them():
 
 def test_unsigned_policy_local_signs_for_a_local_gcs_and_pymavlink_accepts_it():
     vehicle = pymav(key=KEY, sysid=1, compid=1)  # a receiver with the key
-    local = GcsGate(KEY, policy="local", local=True, initial_timestamp=T0)
+    local = GcsGate(KEY, policy="local", local=True, initial_timestamp=mavlink_timestamp())
     out = local(setpoint(pymav(key=None)))
     assert out is not None and out[2] & 1 and out[-13] == LINK_ON_BEHALF
     msg = vehicle.parse_char(out)
@@ -265,7 +264,7 @@ def test_ten_thousand_bad_frames_none_pass_quickly():
             f[-rng.randint(1, 6)] ^= 1 << rng.randrange(8)
             bad.append(bytes(f))
         elif k == 1:
-            bad.append(setpoint(pymav(key=OTHER, ts=T0 + i), 999.0))
+            bad.append(setpoint(pymav(key=OTHER, ts=mavlink_timestamp() + i), 999.0))
         elif k == 2:
             bad.append(rng.choice(captured))
         else:
@@ -323,5 +322,5 @@ def test_setup_from_config_relative_paths_and_state(tmp_path):
 def test_verifier_state_is_per_stream_tuple():
     v = Verifier(KEY)
     for link in (0, 1, 2):
-        assert v.verify(sign_frame(setpoint(pymav(key=None)), KEY, link, T0)).value == "ok"
+        assert v.verify(sign_frame(setpoint(pymav(key=None)), KEY, link, mavlink_timestamp())).value == "ok"
     assert set(v.streams) == {(255, 190, 0), (255, 190, 1), (255, 190, 2)}
