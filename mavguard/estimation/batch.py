@@ -98,7 +98,9 @@ def run_log(engine, log: CallLog) -> RunResult:
         if hold <= 0 and engine.t is not None and engine._w is not None:
             j, e, stopped = _run(engine, log, tab, X6, lists, k, e, res)
             if j < m and stopped:
-                hold = engine.FAST_MIN
+                # after a run that could not start or was cut short, step a few samples
+                # before trying again; at the noise estimate's update, only that one
+                hold = 1 if stopped == "update" else engine.FAST_MIN
         if j == k:
             res.put(k, engine.step(T[k], X6[k, :3], X6[k, 3:], tab.ref(lists[5][k]), log.attitude(k)))
             j = k + 1
@@ -141,7 +143,11 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
             if e1 < ne and evb[e1] == k:
                 break  # a restart before sample k: step() handles it
         tk = T[k]
-        if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att or tk >= nz_next:
+        if tk >= nz_next:
+            if k == k0:
+                return k0, e0, "update"  # the update's sample: step() makes it
+            break
+        if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
             break
         for q in range(e, e1):
             te = evt[q]

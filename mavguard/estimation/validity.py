@@ -76,6 +76,13 @@ def transient(err: ModelError, u0: np.ndarray, a0: np.ndarray, s0) -> np.ndarray
     d_lag [|D_h|, |D_h|, |D_z|] + d_sat |s0|, D = u0 - a0 (u0 the GCS's command as the
     vehicle can follow it, a0 the same through the lag, s0 what the envelope clipped,
     None: nothing)."""
+    if u0.ndim == 1:  # one sample, on floats (the live path)
+        dx, dy, dz = float(u0[0] - a0[0]), float(u0[1] - a0[1]), float(u0[2] - a0[2])
+        dh = err.lag * math.hypot(dx, dy)
+        sat = 0.0
+        if s0 is not None and err.sat > 0:
+            sat = err.sat * math.sqrt(float(s0[0] * s0[0] + s0[1] * s0[1] + s0[2] * s0[2]))
+        return np.array((dh + sat, dh + sat, err.lag * abs(dz) + sat))
     d = u0 - a0
     # the tilt lags as a vector: its error turns between x and y, so both horizontal
     # axes take the norm of the horizontal transient
@@ -88,6 +95,12 @@ def transient(err: ModelError, u0: np.ndarray, a0: np.ndarray, s0) -> np.ndarray
 
 def coupling(err: ModelError, u0: np.ndarray, a0: np.ndarray) -> np.ndarray:
     """The vertical second-order term of (13.1): |D_h| (|u0_h| + |a0_h|) / g on z."""
+    if u0.ndim == 1:  # one sample, on floats (the live path)
+        if not err.coupling:
+            return np.zeros(3)
+        ux, uy, ax, ay = float(u0[0]), float(u0[1]), float(a0[0]), float(a0[1])
+        z = math.hypot(ux - ax, uy - ay) * (math.hypot(ux, uy) + math.hypot(ax, ay)) / GRAVITY
+        return np.array((0.0, 0.0, z))
     d = u0 - a0
     z = np.hypot(d[..., 0], d[..., 1]) * (np.hypot(u0[..., 0], u0[..., 1]) + np.hypot(a0[..., 0], a0[..., 1]))
     z = z / GRAVITY if err.coupling else 0.0 * z
