@@ -24,6 +24,7 @@ from .calllog import RESTART, CallLog, in_force_or, take
 from .model import Reference, control, position_error
 from .outputs import RunResult
 from .system import OUT
+from .equations import interval_residual
 from .validity import shrink
 
 
@@ -121,6 +122,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         return k0, e0, True
     key = int(round(dt * 1e6))
     has_att = with_att[k0]
+    if engine.err is not None and (engine.detector.evidence or engine.detector.attack):
+        return k0, e0, True  # under attack evidence the allowance is frozen, sample by sample (13.4)
     nz = engine.noise
     if nz is not None and not nz.estimated:
         return k0, e0, True  # the first samples, until the first estimate: step() makes it
@@ -200,6 +203,12 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
             bad |= env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
         if bad.any():
             stop = int(np.argmax(bad))
+    if engine.err is not None:
+        # the run ends before the first attack evidence: from there the allowance is frozen
+        # (13.4), which step() does sample by sample
+        ev = np.flatnonzero(interval_residual(Y[:stop, OUT["excess"]], engine._n_now) > engine.detector.thresholds["r"])
+        if ev.size:
+            stop = int(ev[0])
     if stop == 0:
         return k0, e0, True
     m = stop

@@ -318,7 +318,15 @@ class Engine:
             self.F_ev = F_hat
         else:
             # the model's own error bound (13.1) widens the bounds (13.2) and discounts F_hat (13.3)
-            mu, self._peak = self.allowance(X, u_0, s_0, dt, self._peak if dt > 0 else None)
+            frozen = self.detector.evidence or self.detector.attack
+            prev = self._peak if dt > 0 else None
+            mu, P = self.allowance(X, u_0, s_0, dt, prev)
+            if frozen and prev is not None:
+                # under attack evidence the allowance may not grow: the vehicle displaced by
+                # the attack makes the GCS's command a transient, which must not explain the
+                # attack away (13.4)
+                mu, P = mu - P + np.minimum(P, prev), np.minimum(P, prev)
+            self._peak = P
             mu = mu + self._w_noise[:3]  # the noise's share of the expectation's error (kp dn_p + kv dn_v)
             if dt > 0:
                 q = self._w_noise[3:]
@@ -328,7 +336,11 @@ class Engine:
             else:
                 self._hist = np.zeros((self._H.shape[0], 6))
             self._hist[0, :3] = mu
-            rate, self._peak_rate = self.rate_allowance(X, dt, self._peak_rate if dt > 0 else None)
+            prev_r = self._peak_rate if dt > 0 else None
+            rate, PR = self.rate_allowance(X, dt, prev_r)
+            if frozen and prev_r is not None:
+                rate, PR = self.err.rate * np.minimum(PR, prev_r), np.minimum(PR, prev_r)
+            self._peak_rate = PR
             self._hist[0, 3:] = rate
             self._mu = mu
             d = self._delta
