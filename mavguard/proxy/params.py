@@ -135,6 +135,7 @@ class ParamsStage:
         self.estimators = estimators  # detect.Estimators
         self.enabled = bool(cfg.vehicle.params)
         self.request = request and self.enabled
+        self.replay = not request  # a replay's pass: it sends nothing, and applies each value at once
         self.retry_interval = float(retry_interval)
         self.tries = int(tries)
         self.timeout = float(timeout)
@@ -290,6 +291,11 @@ class ParamsStage:
     def _changed(self, v: VehicleState, r: _Read) -> None:
         """Apply once the batch of events is handled (a burst of PARAM_VALUEs: one rebuild)."""
         r.dirty = True
+        if self.replay:
+            # a replay applies at once: its reader's batches (4,096 events, or one record)
+            # must not move the moment the model takes effect (it moved 1.8 s of vehicle time)
+            self._apply(v.sysid)
+            return
         if not r.scheduled:
             r.scheduled = True
             sysid = v.sysid
