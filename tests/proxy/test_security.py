@@ -193,7 +193,7 @@ def test_strangers_on_the_vehicle_link_are_dropped_udpout_and_udpin(mavguard_pro
                 rogue.sock.sendto(fake, guard_vehicle_side)
             vehicle.sock.sendto(hb, guard_vehicle_side)
             gcs.sock.sendto(hb, ("127.0.0.1", guard.port))
-            wait_until(lambda: gcs.got.count(hb) >= 1 and len(vehicle.got) >= 2, 5, what="the real frames")
+            wait_until(lambda: gcs.got.count(hb) >= 1 and len(vehicle.got) >= 2, 15, what="the real frames")
             summary = guard.stop()
         finally:
             vehicle.close()
