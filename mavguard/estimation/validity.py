@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .equations import recur
 from .linalg import expm
 from .model import B
 
@@ -169,13 +170,7 @@ class Widening:
     def run(self, delta: np.ndarray, dt: float, mu_prev: np.ndarray, mu: np.ndarray) -> np.ndarray:
         """Rows: Delta after each step of a run (mu at the start and the end of each)."""
         phiT, g0T, g1T = self.discrete(dt)
-        b = mu_prev @ g0T + mu @ g1T
-        out = np.empty_like(b)
-        d = delta
-        for k in range(b.shape[0]):
-            d = d @ phiT + b[k]
-            out[k] = d
-        return out
+        return recur(delta, phiT.T, mu_prev @ g0T + mu @ g1T)
 
 
 def envelope_of(h: np.ndarray, dt: float) -> tuple[float, float]:
