@@ -15,6 +15,7 @@ samples make a run, the setpoints in force over each step (the queue rule of
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Optional
 
@@ -24,7 +25,6 @@ from .calllog import RESTART, CallLog, in_force_or, take
 from .model import Reference, control, position_error
 from .outputs import RunResult
 from .system import OUT
-from .equations import interval_residual
 from .validity import shrink
 
 
@@ -122,8 +122,9 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         return k0, e0, True
     key = int(round(dt * 1e6))
     has_att = with_att[k0]
-    if engine.err is not None and (engine.detector.evidence or engine.detector.attack):
-        return k0, e0, True  # under attack evidence the allowance is frozen, sample by sample (13.4)
+    # under attack evidence the allowance is frozen (13.4): the run assumes the state it
+    # starts in holds throughout, and ends where the detector says otherwise
+    frozen = engine.err is not None and (engine.detector.evidence or engine.detector.attack)
     nz = engine.noise
     if nz is not None and not nz.estimated:
         return k0, e0, True  # the first samples, until the first estimate: step() makes it
@@ -175,6 +176,10 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     Xprev = np.vstack([engine._x[None, :], Xm[:-1]])  # the state at the start of each step
     rt = tab.at(R)
     U0 = control(Xm, rt)  # what the GCS's setpoints command   (5)
+    S0 = None
+    if cfg.envelope is not None:
+        S0 = cfg.envelope.excess(U0)
+        U0 = U0 - S0  # as the vehicle can follow it, as step() feeds the lag and the ISMSC
     UF = control(Xm, tab.at(np.array(ends)))  # the setpoint in force, at the end of each step
     UA = control(Xprev, tab.at(np.array(starts)))  # and at its start
     W = np.empty((m, 13))
@@ -188,7 +193,7 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     Fh = Y[:, OUT["F_hat"]]
     Fev, val = Fh, None
     if engine.err is not None:
-        Fev, val = _validity(engine, key * 1e-6, Xs, U0, Y, Fh)
+        Fev, val = _validity(engine, key * 1e-6, Xs, U0, S0, Y, Fh, frozen)
     # the envelope: the run ends before the first sample whose command (at the start or
     # the end of its step) the vehicle would clip; step() then feeds the estimators the
     # clipped command (Engine._expected)
@@ -197,18 +202,13 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     if env is not None:
         # both ends use F_hat of the step before: as evidence (less nu) or whole while
         # compensating, which only conclude() decides, so a run stops where either clips
-        bad = env.excess(U0).any(axis=1)  # step() feeds the lag u_0 as the vehicle can follow it
-        for F, F0 in ((Fev, engine.F_ev), (Fh, engine.F_hat)):
+        bad = np.zeros(m, bool)
+        # (under evidence, the whole F_hat: Engine._expected)
+        for F, F0 in (((Fh, engine.F_hat),) if frozen else ((Fev, engine.F_ev), (Fh, engine.F_hat))):
             Fprev = np.vstack([F0[None, :], F[:-1]])
             bad |= env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
         if bad.any():
             stop = int(np.argmax(bad))
-    if engine.err is not None:
-        # the run ends before the first attack evidence: from there the allowance is frozen
-        # (13.4), which step() does sample by sample
-        ev = np.flatnonzero(interval_residual(Y[:stop, OUT["excess"]], engine._n_now) > engine.detector.thresholds["r"])
-        if ev.size:
-            stop = int(ev[0])
     if stop == 0:
         return k0, e0, True
     m = stop
@@ -216,7 +216,27 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     Tr = log.t[k0:k0 + m]
     dts = np.diff(np.concatenate([[t_prev], Tr])).tolist()  # the measured steps, as step() takes them
     EP = position_error(Xm, tuple(a[:m] for a in rt))
-    flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
+    det = engine.detector
+    if engine.err is not None:
+        saved = (_snapshot(det), _snapshot(engine.comp))
+        det.trace = []
+    try:
+        flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
+        if engine.err is not None:
+            # the allowance of sample k assumed the evidence after sample k - 1: where that
+            # changed, the run ends there and is concluded again on its valid part
+            changed = [k for k in range(1, m) if det.trace[k - 1] != frozen]
+            if changed:
+                m = changed[0]
+                det.__dict__.update(saved[0])
+                engine.comp.__dict__.update(saved[1])
+                det.trace = None
+                Xm, Xs, Y, Fh, Fev = Xm[:m], Xs[:m], Y[:m], Fh[:m], Fev[:m]
+                Tr, dts, EP = Tr[:m], dts[:m], EP[:m]
+                flags, compd, on, x_tilde, r, uc, sig = engine.conclude(key * 1e-6, dts, Xm, Xs, Y, EP, Fev)
+                stop = m  # cut short: step() takes the next sample
+    finally:
+        det.trace = None
     up, lo = Xs[:, engine.sys.s_up], Xs[:, engine.sys.s_lo]
     if val is not None:
         D, M6, P, PR = val
@@ -246,15 +266,24 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     return k0 + m, e_next, stop < len(ends)
 
 
-def _validity(engine, dt: float, Xs, U0, Y, Fh) -> tuple:
+_SHARED = ("cfg", "_gains", "thresholds")  # the configuration and its caches: not state
+
+
+def _snapshot(obj) -> dict:
+    """A state machine's state, to undo a conclude(): its attributes, the mutable ones copied."""
+    return {k: (v if k in _SHARED or isinstance(v, (bool, int, float, str, type(None)))
+                else copy.deepcopy(v)) for k, v in obj.__dict__.items()}
+
+
+def _validity(engine, dt: float, Xs, U0, S0, Y, Fh, frozen: bool) -> tuple:
     """The model-error allowance over a run (validity.py; Engine.step's block on rows):
     mu (13.1) at each sample, the bounds' widening Delta (13.2), the interval excess less
     Delta (in Y, in place), and F_hat less nu (13.3).  Returns (F_ev, (Delta, mu and its
     rate bound as rows of 6, the held transient))."""
-    mu, P = engine.allowance(Xs, U0, None, dt, engine._peak)  # the run holds no sample whose u_0 the envelope clips
+    mu, P = engine.allowance(Xs, U0, S0, dt, engine._peak, frozen)
     wn = engine._w_noise
     mu = mu + wn[:3]  # the noise's share (section 14), constant over the run
-    rate, PR = engine.rate_allowance(Xs, dt, engine._peak_rate)
+    rate, PR = engine.rate_allowance(Xs, dt, engine._peak_rate, frozen)
     M6 = np.concatenate([mu, rate], axis=1)
     W9 = np.concatenate([mu, np.broadcast_to(wn[3:], (mu.shape[0], 6))], axis=1)
     W9p = np.vstack([np.concatenate([engine._mu, wn[3:]])[None, :], W9[:-1]])

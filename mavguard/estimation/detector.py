@@ -130,6 +130,8 @@ class Detector:
         # False while the noise the thresholds need is not known yet (the engine estimates
         # it from the telemetry, section 14): no verdict until it is
         self.ready = True
+        # the batch path's record, per sample, of "attack evidence or flag" after it (None: off)
+        self.trace: list | None = None
         c = self.cfg
         self._attack = Persistent(c.t_on, c.t_off)
         self._uio = Persistent(c.t_on, c.t_off)
@@ -227,6 +229,8 @@ class Detector:
         persistence of each condition, the flag, and ``compensated``."""
         self.elapsed += dt
         if self.elapsed < self.cfg.warmup - 1e-9 or not self.ready:  # not armed
+            if self.trace is not None:
+                self.trace.append(self.evidence or self.attack)
             return self.flag
         self.evidence = evidence
         self.attack = self._attack.update(dt, evidence)
@@ -238,6 +242,8 @@ class Detector:
         else:
             self.flag = AUD if self.aud else SAFE
         self.compensated = bool(self.attack and compensating and near)
+        if self.trace is not None:
+            self.trace.append(self.evidence or self.attack)
         return self.flag
 
     def update(self, dt: float, e_p, x_tilde, r: float, compensating: bool, F_hat=None) -> int:

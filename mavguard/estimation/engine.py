@@ -234,9 +234,12 @@ class Engine:
         if env is None:
             return u
         # the estimate as evidence (less what the model's error explains, 13.3), or the
-        # whole estimate once the compensation acts on it: then the attack is established
-        # and the vehicle executes sat(u_fwd + F_a), so that is what must saturate
-        e = env.excess(u + (self.F_hat if self.comp.on else self.F_ev))
+        # whole estimate once there is attack evidence or the compensation acts on it: then
+        # the attack is established and the vehicle executes sat(u_fwd + F_a), so that is
+        # what must saturate (discounted, the model clipped a vehicle under a steady bias
+        # attack that was not clipped)
+        det = self.detector
+        e = env.excess(u + (self.F_hat if (self.comp.on or det.evidence or det.attack) else self.F_ev))
         return u if e is None else u - e
 
     def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
@@ -319,14 +322,10 @@ class Engine:
         else:
             # the model's own error bound (13.1) widens the bounds (13.2) and discounts F_hat (13.3)
             frozen = self.detector.evidence or self.detector.attack
-            prev = self._peak if dt > 0 else None
-            mu, P = self.allowance(X, u_0, s_0, dt, prev)
-            if frozen and prev is not None:
-                # under attack evidence the allowance may not grow: the vehicle displaced by
-                # the attack makes the GCS's command a transient, which must not explain the
-                # attack away (13.4)
-                mu, P = mu - P + np.minimum(P, prev), np.minimum(P, prev)
-            self._peak = P
+            # under attack evidence the allowance may not grow: the vehicle displaced by the
+            # attack makes the GCS's command a transient, which must not explain the attack
+            # away (13.4)
+            mu, self._peak = self.allowance(X, u_0, s_0, dt, self._peak if dt > 0 else None, frozen)
             mu = mu + self._w_noise[:3]  # the noise's share of the expectation's error (kp dn_p + kv dn_v)
             if dt > 0:
                 q = self._w_noise[3:]
@@ -336,11 +335,7 @@ class Engine:
             else:
                 self._hist = np.zeros((self._H.shape[0], 6))
             self._hist[0, :3] = mu
-            prev_r = self._peak_rate if dt > 0 else None
-            rate, PR = self.rate_allowance(X, dt, prev_r)
-            if frozen and prev_r is not None:
-                rate, PR = self.err.rate * np.minimum(PR, prev_r), np.minimum(PR, prev_r)
-            self._peak_rate = PR
+            rate, self._peak_rate = self.rate_allowance(X, dt, self._peak_rate if dt > 0 else None, frozen)
             self._hist[0, 3:] = rate
             self._mu = mu
             d = self._delta
@@ -360,14 +355,14 @@ class Engine:
         self.last = out
         return out
 
-    def allowance(self, X, u_0, s_0, dt, peak):
+    def allowance(self, X, u_0, s_0, dt, peak, frozen: bool = False):
         """mu of (13.1) for one sample or rows, and the transient's size held
         (``validity.held`` from ``peak``, the last sample's; None at a start): the GCS's
         command u_0 as the vehicle can follow it, the same through the lag (the stacked
         system's lag_ref states) and what the envelope clipped of it (``s_0``, None:
-        nothing)."""
+        nothing); ``frozen``: under attack evidence (13.4, ``validity.held``)."""
         a0 = lag_output(X[..., self.sys.s_lr], u_0, self.sys.ClT, self.sys.DlT)
-        P = held(self.err, dt, peak, transient(self.err, u_0, a0, s_0))
+        P = held(self.err, dt, peak, transient(self.err, u_0, a0, s_0), frozen)
         return P + coupling(self.err, u_0, a0), P
 
     def set_noise(self, sigma_p: float, sigma_v: float) -> None:
@@ -391,7 +386,7 @@ class Engine:
         self.detector.set_noise(sp)
         self.detector.ready = True
 
-    def rate_allowance(self, X, dt, peak):
+    def rate_allowance(self, X, dt, peak, frozen: bool = False):
         """The bound on the error of the acceleration's rate, and its held size: d_rate
         times the rate of the GCS's command through the lag (its lag states' second
         component), held like the transient (``validity.held``), on the lagged horizontal
@@ -400,7 +395,7 @@ class Engine:
         lr = X[..., self.sys.s_lr]
         for j, i in enumerate(self.sys.lagged):
             x[..., i] = np.abs(lr[..., 2 * j + 1])
-        P = held(self.err, dt, peak, x)
+        P = held(self.err, dt, peak, x, frozen)
         return self.err.rate * P, P
 
     def conclude(self, dt: float, dts, x, X, Y, e_p, F_ev) -> tuple:

@@ -334,7 +334,11 @@ class Envelope:
         nn = xp.sqrt(nx * nx + ny * ny + nz * nz)
         nx, ny, nz = nx / nn, ny / nn, nz / nn
         fn = -ax * nx - ay * ny + fz * nz
-        return xp.stack([ax + fn * nx, ay + fn * ny, az - (gravity - fn * nz)])
+        # where the tilt limit does not cut, the vehicle follows the demand (less the
+        # vertical clamp) exactly: zeros, not the formula's round-off (the batch path
+        # ends a run at any nonzero excess)
+        return xp.stack([xp.where(tilt, ax + fn * nx, 0.0), xp.where(tilt, ay + fn * ny, 0.0),
+                         xp.where(tilt, az - (gravity - fn * nz), az - azc)])
 
     @property
     def tan_tilt(self) -> float:

@@ -108,14 +108,29 @@ def coupling(err: ModelError, u0: np.ndarray, a0: np.ndarray) -> np.ndarray:
     return np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
 
 
-def held(err: ModelError, dt: float, prev, x: np.ndarray) -> np.ndarray:
+def held(err: ModelError, dt: float, prev, x: np.ndarray, frozen: bool = False) -> np.ndarray:
     """The transient's size held: P_k = max(x_k, e^(-dt / tau_m) P_k-1), for one sample
     (``prev`` the last P, or None at a start) or rows (``prev`` the P before the first
     row).  A lag model's error outlives the instant its transient is large (its phase
     error shows when u - a crosses zero), so the bound keeps the recent peak for the
     lag's own memory.  Rows: P_k = max_j x_j e^(-(k - j) dt / tau_m), a running maximum
-    in the log domain."""
-    if err.memory <= 0 or prev is None:
+    in the log domain.
+
+    ``frozen`` (under attack evidence, 13.4): the held size may not grow,
+    P_k = min(max(x_k, e^(-dt / tau_m) P_k-1), P_k-1), one row after the other."""
+    if prev is None:
+        return x
+    if frozen:
+        a = math.exp(-dt / err.memory) if err.memory > 0 else 0.0
+        if x.ndim == 1:
+            return np.minimum(np.maximum(x, a * prev), prev)
+        out = np.empty_like(x)
+        p = prev
+        for k in range(x.shape[0]):
+            p = np.minimum(np.maximum(x[k], a * p), p)
+            out[k] = p
+        return out
+    if err.memory <= 0:
         return x
     c = dt / err.memory
     if x.ndim == 1:
