@@ -665,9 +665,9 @@ class _Reconnecting(_Stream):
     def _start(self) -> None:
         self._thread.start()
 
+    @abstractmethod
     def _open(self):
         """(fd, object, address) of a new connection; OSError if it cannot be made."""
-        raise NotImplementedError
 
     def _connector(self) -> None:
         delay = RECONNECT_MIN
