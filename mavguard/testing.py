@@ -69,6 +69,7 @@ from sitl_mock.testing import (
     SitlProcess,
     SitlProcessError,
     output_of,
+    set_realtime,
     start_attacker,
     start_vehicle,
     stopping_factory,
@@ -491,7 +492,8 @@ class MavproxyProcess(ChildProcess):
     of the user's (``~/.mavinit.scr``) changes what it does.
     """
 
-    def __init__(self, argv: Sequence[str], work_dir: Union[str, Path], tlog: Optional[Path] = None):
+    def __init__(self, argv: Sequence[str], work_dir: Union[str, Path], tlog: Optional[Path] = None,
+                 realtime: Optional[int] = REALTIME):
         self.argv = list(argv)
         self.tlog = tlog
         self.returncode: Optional[int] = None
@@ -499,6 +501,11 @@ class MavproxyProcess(ChildProcess):
         env = dict(os.environ, HOME=str(Path(work_dir).resolve()), PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(self.argv, cwd=work_dir, env=env, stdin=subprocess.DEVNULL,
                                      stdout=self._out, stderr=subprocess.STDOUT, start_new_session=True)
+        if realtime:
+            # as the mock world's processes: a CPU-bound job beside the test must not stall
+            # the forwarder in the middle of the flight (a loaded suite saw the GCS's setpoints
+            # stop for over a second, and the replayed guard paused for it)
+            set_realtime(self.proc.pid, realtime)
 
     def output(self) -> str:
         """What it printed (stdout and stderr) so far."""
@@ -513,7 +520,8 @@ class MavproxyProcess(ChildProcess):
 
 
 def start_mavproxy(master: str, *, out: Union[str, Sequence[str]], work_dir: Union[str, Path],
-                   tlog: Optional[Union[str, Path]] = None, extra_args: Sequence[str] = ()) -> MavproxyProcess:
+                   tlog: Optional[Union[str, Path]] = None, extra_args: Sequence[str] = (),
+                   realtime: Optional[int] = REALTIME) -> MavproxyProcess:
     """Start MAVProxy as a forwarder between ``master`` (e.g. ``stack.gcs_url``) and ``out``
     (e.g. ``udpout:127.0.0.1:PORT`` of a GCS listening there); returns at once (a GCS knows
     it is up when the vehicle's frames reach it).  Raises ``ModuleNotFoundError`` naming
@@ -523,7 +531,7 @@ def start_mavproxy(master: str, *, out: Union[str, Sequence[str]], work_dir: Uni
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     return MavproxyProcess(mavproxy_argv(master, out=out, tlog=tlog, extra_args=extra_args), work,
-                           None if tlog is None else Path(tlog))
+                           None if tlog is None else Path(tlog), realtime)
 
 
 # --------------------------------------------------------------------------------------
