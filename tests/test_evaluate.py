@@ -131,6 +131,7 @@ def test_a_3_m_attack_is_flagged_and_rewritten_a_legit_hover_is_not():
     assert keep["vehicle"].counters["setpoints"] > attacked["gcs_setpoints"]
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_flights_do_not_depend_on_what_was_flown_before():
     """What makes --workers N give --workers 1's results: a flight's record depends on the
     flight alone, not on the flights flown before it in the same process."""

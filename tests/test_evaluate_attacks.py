@@ -212,6 +212,7 @@ def test_rising_edges_restart_with_the_estimator():
 
 # --- the command ----------------------------------------------------------------------------
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_command_json_is_complete_and_bit_identical(tmp_path, capsys):
     docs = []
     for name in ("a.json", "b.json"):

@@ -12,6 +12,10 @@ from sitl_mock.scenario import load_scenario
 
 from .helpers import GAINS
 
+# whole paper flights in process, replayed messy: the full suite runs them; the quick loop
+# keeps tests/estimation/test_batch.py's randomised equivalence of the two paths
+pytestmark = pytest.mark.slow
+
 
 def recorded_calls(name, plant, config, arm, rate=50.0, noise=False):
     """The engine calls of a live (lockstep) flight: what a replay of its log makes."""

@@ -34,6 +34,7 @@ def _run(argv, capsys):
     return rc, cap.out, cap.err
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_clean_log_reports_the_attack_and_its_compensation(logs, tmp_path, capsys):
     js = tmp_path / "r.json"
     rc, out, err = _run(["replay", str(logs["clean"]), "--json", str(js), "--plots", str(tmp_path / "p")], capsys)

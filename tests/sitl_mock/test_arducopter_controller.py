@@ -159,6 +159,7 @@ def test_param_change_takes_effect_jerk_and_accel():
     assert 1.5 < jerk <= 2.0 + 1e-6
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_climb_and_descent_limited_to_wpnav_speed_up_dn():
     """The shaped path keeps to WPNAV_SPEED_UP/DN exactly; the body, behind it by the
     vertical loops (PSC_VELZ_P, PSC_ACCZ, the 2 Hz throttle filter), within 6 %."""

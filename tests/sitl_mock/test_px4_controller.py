@@ -129,6 +129,7 @@ def test_vertical_velocity_limits_up_and_down():
 # -- velocity tracking with the integrator ---------------------------------------------------
 
 @pytest.mark.parametrize("i_gain, steady", [(0.4, 0.0), (0.0, -1.0 / 1.8)])
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_velocity_setpoint_tracked_under_constant_disturbance(i_gain, steady):
     pl = hover_plant(MPC_XY_VEL_I_ACC=i_gain)
     pl.set_setpoint(Setpoint(velocity=(2.0, 0.0, 0.0), yaw=0.0))
