@@ -26,7 +26,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 from pymavlink.dialects.v20 import ardupilotmega as _m
@@ -34,12 +34,12 @@ from pymavlink.dialects.v20 import ardupilotmega as _m
 from mavguard.protocol import Frame, command_long, decode, encode_message, join, split
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.messages import (Attitude, CommandAck, Heartbeat, LocalPositionNed,
-                                        SetPositionTargetLocalNed, Statustext)
+                                        Statustext)
 from mavguard.protocol.setpoint import (ACCELERATION_IGNORE, POSITION_IGNORE, VELOCITY_IGNORE, YAW_RATE_IGNORE,
                                         CoordinateFrame)
 from mavguard.proxy.autopilot import AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED, MAV_TYPE_GCS
 from mavguard.proxy.events import MSG_SETPOINT, GcsDatagram, Setpoint, VehicleDatagram
-from mavguard.proxy.guard import VEHICLE, VEHICLE_INTEREST, Guard
+from mavguard.proxy.guard import VEHICLE, VEHICLE_INTEREST
 
 from .flights import Flight, anchors_on_telemetry, end_point, setpoint_at
 
@@ -381,16 +381,8 @@ def daemon_guard(args, log: Callable[[str], None], extra_stages: Callable[[list]
     (its wake-up pipe)."""
     from mavguard.proxy import daemon
 
-    def guard_on_event_clock(opts, stages, **kw):
-        kw["clock"] = None
-        return Guard(opts, list(stages) + list(extra_stages(stages)), **kw)
-
-    saved = daemon.open_link, daemon.Guard
-    daemon.open_link, daemon.Guard = _NoLink, guard_on_event_clock
-    try:
-        fwd, guard, record, alert, info = daemon.build(args, log=log)
-    finally:
-        daemon.open_link, daemon.Guard = saved
+    fwd, guard, record, alert, info = daemon.build(args, log=log, links=_NoLink, clock=None,
+                                                   extra_stages=extra_stages)
     return guard, fwd.compensate, alert, fwd
 
 
@@ -467,7 +459,7 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
     records (for tests and diagnosis).
     """
     from sitl_mock.attack_kinds import InPathAttacker as Attacker
-    from sitl_mock.vehicle import STEP_US, Vehicle, VehicleConfig
+    from sitl_mock.vehicle import Vehicle, VehicleConfig
 
     w0 = time.perf_counter()
     plant = plant or plant_for(flight.vehicle)

@@ -117,9 +117,11 @@ def _cli_entry(args) -> int:
     return run(args)
 
 
-def build(args, log=None):
+def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     """(forwarder, guard, record stage, alert stage, info) from parsed arguments; ``UserError``
-    for mistakes."""
+    for mistakes.  For a run without sockets (``mavguard evaluate``'s lockstep loop):
+    ``links(url)`` makes the transports instead of ``open_link``, ``clock=None`` runs the
+    guard on its events' clock, ``extra_stages(stages)`` gives passive stages to append."""
     # what only the proxy runs (its configuration's dataclasses, the stages): imported here,
     # so that the other commands, which all build this parser, do not compile it
     from mavguard.config import ConfigError
@@ -176,8 +178,9 @@ def build(args, log=None):
                 raise UserError(f"cannot write {path}: directory {d} does not exist")
     gcs = vehicle = None
     try:
-        gcs = open_link(args.gcs)
-        vehicle = open_link(args.vehicle)
+        opener = open_link if links is None else links
+        gcs = opener(args.gcs)
+        vehicle = opener(args.vehicle)
     except LinkError as exc:
         if gcs is not None:
             gcs.close()
@@ -230,7 +233,10 @@ def build(args, log=None):
               params, alert, sig.stage, policy, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
-    guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude)
+    if extra_stages is not None:
+        stages = list(stages) + list(extra_stages(stages))
+    kw = {} if clock == "wall" else {"clock": clock}
+    guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude, **kw)
     if not args.switch_interval > 0:
         raise UserError("--switch-interval must be positive")
     # the loop rewrites through the envelope's clip: the guard's own setpoints stay inside it
