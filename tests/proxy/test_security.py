@@ -174,12 +174,16 @@ def test_strangers_on_the_vehicle_link_are_dropped_udpout_and_udpin(mavguard_pro
     mav = M.MAVLink(None, 1, 1)
     hb = bytes(M.MAVLink_heartbeat_message(2, 12, 0x80 | 1, 6 << 16, 4, 3).pack(mav))
     fake = bytes(M.MAVLink_heartbeat_message(2, 12, 0, 4 << 16, 4, 3).pack(mav))
+    # the GCS speaks as a GCS (sysid 255): with the vehicle's own heartbeat bytes it claimed
+    # the vehicle's sysid, and whether the guard then routed the vehicle's frames to it
+    # depended on which it heard first
+    ghb = bytes(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(M.MAVLink(None, 255, 190)))
     for scheme in ("udpout", "udpin"):
         vehicle, gcs, rogue = Peer(), Peer(), Peer()
         try:
             if scheme == "udpout":
                 guard = mavguard_proxy(f"udpout:127.0.0.1:{vehicle.port}", extra_args=["--no-rate-requests"])
-                gcs.sock.sendto(hb, ("127.0.0.1", guard.port))
+                gcs.sock.sendto(ghb, ("127.0.0.1", guard.port))
                 wait_until(lambda: vehicle.addr is not None, 5, what="the guard's vehicle socket")
                 guard_vehicle_side = vehicle.addr
             else:
@@ -188,12 +192,20 @@ def test_strangers_on_the_vehicle_link_are_dropped_udpout_and_udpin(mavguard_pro
                 vehicle.sock.sendto(hb, guard_vehicle_side)  # the vehicle speaks first
                 # the guard answers a new autopilot with its parameter reads: it knows the vehicle
                 wait_until(lambda: vehicle.got, 5, what="the guard to answer the vehicle")
-                gcs.sock.sendto(hb, ("127.0.0.1", guard.port))
+                gcs.sock.sendto(ghb, ("127.0.0.1", guard.port))
             for _ in range(5):
                 rogue.sock.sendto(fake, guard_vehicle_side)
             vehicle.sock.sendto(hb, guard_vehicle_side)
-            gcs.sock.sendto(hb, ("127.0.0.1", guard.port))
-            wait_until(lambda: gcs.got.count(hb) >= 1 and len(vehicle.got) >= 2, 15, what="the real frames")
+            gcs.sock.sendto(ghb, ("127.0.0.1", guard.port))
+            # a vehicle heartbeats at 1 Hz: the guard forwards one as soon as it knows the GCS
+            # (the loop may read the vehicle's datagram before the GCS's first one)
+
+            def arrived():
+                if gcs.got.count(hb) >= 1 and len(vehicle.got) >= 2:
+                    return True
+                vehicle.sock.sendto(hb, guard_vehicle_side)
+                return False
+            wait_until(arrived, 15, interval=0.2, what="the real frames")
             summary = guard.stop()
         finally:
             vehicle.close()
