@@ -24,7 +24,6 @@ import contextlib
 import io
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -34,18 +33,11 @@ from pathlib import Path
 
 
 def _machine() -> str:
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    """bench/replay.py's machine line, with the CPUs this process may use."""
     from mavguard.fleet import usable_cpus
+    from replay import _machine as machine  # bench/replay.py, beside this script
 
-    return f"{cpu or 'unknown CPU'}, {usable_cpus()} usable CPUs, Python {platform.python_version()}"
+    return f"{machine()}, {usable_cpus()} usable"
 
 
 def _command(folder: Path, out: Path, workers: int) -> float:
