@@ -253,11 +253,16 @@ class Px4Controller(FlightController):
         if txy > txy_max:
             thr[0] = thr[0] / txy * txy_max
             thr[1] = thr[1] / txy * txy_max
-        # tracking anti-windup on the horizontal integrator (Rundqwist 1990)
+        # tracking anti-windup on the horizontal integrator (Rundqwist 1990), run only
+        # where the produced horizontal acceleration falls short of the demanded one
+        # (PositionControl::_velocityControl, acc_limited_xy: "the ARW loop needs to run
+        # if the signal is saturated only")
         arw = 2.0 / kvp[0]
         k = GRAVITY / hover
-        vel_err[0] -= arw * (acc_sp[0] - thr[0] * k)
-        vel_err[1] -= arw * (acc_sp[1] - thr[1] * k)
+        px, py = thr[0] * k, thr[1] * k
+        if acc_sp[0] * acc_sp[0] + acc_sp[1] * acc_sp[1] > px * px + py * py:
+            vel_err[0] -= arw * (acc_sp[0] - px)
+            vel_err[1] -= arw * (acc_sp[1] - py)
         vel_err = [e if _fin(e) else 0.0 for e in vel_err]  # setZeroIfNanVector3f
         for i in range(3):
             vi[i] += vel_err[i] * kvi[i] * dt
