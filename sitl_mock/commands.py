@@ -428,6 +428,8 @@ class Commands:
             self._enter_mode("takeoff")
             return M.MAV_RESULT_ACCEPTED
         # ArduCopter: GUIDED only, param7 metres above home, only from the ground
+        # (ArduCopter/takeoff.cpp Mode::do_user_takeoff: armed, ap.land_complete,
+        # has_user_takeoff; GCS_Mavlink.cpp handle_MAV_CMD_NAV_TAKEOFF: FAILED otherwise)
         if self.mode != "guided":
             return M.MAV_RESULT_FAILED
         if not self.on_ground:
@@ -435,8 +437,32 @@ class Commands:
         if math.isnan(alt) or alt <= 0:
             alt = self.params.get("PILOT_TKOFF_ALT") / 100.0 or 2.5
         goal = (p[0], p[1], self.home[2] - alt)
-        self.ramp = Ramp(p, goal, self.face.takeoff_speed(), self.t)
-        self.hold_yaw = s.attitude[2]
+        self.hold_yaw = s.attitude[2]  # ModeGuided::do_user_takeoff_start: auto_yaw HOLD
+        if self.controller is None:
+            # the paper's controller: a climb profile at WPNAV_SPEED_UP, its demand at rest lifts it
+            self.ramp = Ramp(p, goal, self.face.takeoff_speed(), self.t)
+            return M.MAV_RESULT_ACCEPTED
+        # The stock ArduCopter controller.  ModeGuided::do_user_takeoff_start (mode_guided.cpp)
+        # sets SubMode::TakeOff, pos_control->init_z_controller() and auto_takeoff.start(alt);
+        # ModeGuided::takeoff_run -> _AutoTakeoff::run (takeoff.cpp) then climbs with
+        # pos_control->input_pos_vel_accel_z(complete_alt, 0, 0), the horizontal velocity
+        # held at zero, and the vehicle's own shaping limits (WPNAV_SPEED_UP, WPNAV_ACCEL_Z).
+        # Here: a position target straight above, the controller's Pos sub-mode (input_pos_xyz
+        # with a vertical direction: the same limits, the horizontal position held).
+        self.ramp = None
+        self.external = Setpoint(goal, yaw=self.hold_yaw)
+        self.external_kind = "pos"
+        self.last_external_t = self.t
+        # _AutoTakeoff::run keeps ap.land_complete only while the motors spool up and the
+        # throttle slews up (TKOFF_SLEW_TIME); it clears it once the vehicle moves up
+        # (accel >= 50 % of the maximum, climb >= 10 % of WPNAV_SPEED_UP, or throttle >= 90 %).
+        # The mock models neither spool states nor the throttle slew on the ground, and its
+        # lift-off rule (the controller's demand at rest, one step from a reset) never sees the
+        # shaped climb start (one jerk-limited step from rest asks for PSC_JERK_Z x dt = 1 cm/s^2):
+        # without this the vehicle sat armed on the ground until DISARM_DELAY.  So the takeoff
+        # clears it: the body leaves the ground now, the controller initialised at rest on the
+        # hover throttle (init_z_controller), and climbs on its shaped path.
+        self._lift_off()
         return M.MAV_RESULT_ACCEPTED
 
     def _set_mode(self, base_mode: int, custom_mode: int) -> int:

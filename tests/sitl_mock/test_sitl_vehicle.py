@@ -426,3 +426,22 @@ def test_px4_booted_in_offboard_waits_com_of_loss_t_for_setpoints():
     assert v.mode == "offboard"
     g.run(0.2)
     assert v.mode == "hold"
+
+
+def test_ardupilot_stock_controller_takes_off_on_nav_takeoff():
+    # the stock ArduCopter controller (plant "arducopter"): NAV_TAKEOFF in GUIDED climbs to
+    # the altitude above home and holds it, as _AutoTakeoff::run does; before, its shaped
+    # demand at rest never pointed up and the vehicle stayed on the ground until DISARM_DELAY
+    g = Ground(Vehicle(VehicleConfig(autopilot="ardupilot", plant="arducopter")))
+    g.command(176, 1, 4)
+    assert g.command(400, 1) == M.MAV_RESULT_ACCEPTED
+    assert g.command(22, 0, 0, 0, NAN, NAN, NAN, 4.0) == M.MAV_RESULT_ACCEPTED
+    assert not g.v.on_ground
+    g.run(8.0)
+    s = g.v.true_state
+    assert abs(s.position[2] + 4.0) < 0.05 and math.hypot(s.position[0], s.position[1]) < 0.02
+    assert abs(s.velocity[2]) < 0.05 and g.v.armed and g.v.mode == "guided"
+    assert g.command(22, 0, 0, 0, NAN, NAN, NAN, 6.0) == M.MAV_RESULT_FAILED  # not from the air
+    g.command(176, 1, 9)  # LAND
+    g.run(12.0)
+    assert g.v.on_ground and not g.v.armed
