@@ -238,7 +238,7 @@ class DetectStage:
         self._tell(v, ref, wall)
 
     def _tell(self, v: VehicleState, ref, wall: float) -> None:
-        est = self.estimators.get(v.sysid)
+        est = self.estimators.by_sysid.get(v.sysid)
         if ref is None or est is None:
             return
         try:
@@ -249,10 +249,11 @@ class DetectStage:
     # -- the sample -------------------------------------------------------------------
     def sample(self, v: VehicleState, smp) -> None:
         g = self.guard
-        est = self.estimators.get(v.sysid)
+        ests = self.estimators
+        est = ests.by_sysid.get(v.sysid)
         if est is None:
             return
-        if self.estimators.pending_model(v.sysid) is not None:
+        if ests._pending and ests.pending_model(v.sysid) is not None:
             est = self._apply_deferred(v, est)
         opts = g.opts
         now = g.clock()
@@ -309,8 +310,10 @@ class DetectStage:
         est.out = out
         if out.restarted:
             est.started_t = out.t  # the engine restarted itself (a gap, time back): warm-up again
-        self._recover(v, est, now)
-        g.dispatch("estimate", v, out, smp)
+        if est.fail_open is not None:
+            self._recover(v, est, now)
+        if g._hooks["estimate"]:
+            g.dispatch("estimate", v, out, smp)
 
     def _apply_deferred(self, v: VehicleState, est: Estimator) -> Estimator:
         """A vehicle model that waited for the estimator to be idle: rebuilt on it now if it is."""

@@ -114,7 +114,7 @@ class GuardOptions:
     status_interval: float = 1.0  # wall s between status lines (0: none)
 
 
-@dataclass
+@dataclass(slots=True)
 class Sample:
     """One LOCAL_POSITION_NED to estimate on, with what held when it arrived."""
 
@@ -383,25 +383,28 @@ class Guard:
             if self._notices:
                 self.flush_notices()
             on_event_clock = self._on_event_clock
+            waiting = self._waiting  # the one dict, never rebound: an empty one is falsy
+            run_waiting = self._run_waiting
+            from_vehicle, from_gcs = self._from_vehicle, self._from_gcs
             for ev in batch:
                 wall = ev.wall
                 if on_event_clock:
                     self._event_wall = wall
-                if self._waiting:
-                    self._run_waiting(wall)  # deadlines that passed before this event arrived
+                if waiting:
+                    run_waiting(wall)  # deadlines that passed before this event arrived
                 kind = type(ev)
                 if kind is VehicleDatagram:
-                    self._from_vehicle(ev)
+                    from_vehicle(ev)
                 elif kind is GcsDatagram:
-                    self._from_gcs(ev)
+                    from_gcs(ev)
                 elif kind is GuardSetpoint:
                     v = self.target(ev.msg.target_system)
                     if v is not None:
                         self.guard_setpoint(v, ev.msg, wall)
                 else:
                     raise TypeError(f"not a guard event: {kind.__name__}")
-                if self._waiting:
-                    self._run_waiting(wall)
+                if waiting:
+                    run_waiting(wall)
         finally:
             self._in_batch = False
             after, self._after = self._after, []
@@ -426,15 +429,14 @@ class Guard:
         return min(self._wait_deadline.values()) if self._wait_deadline else None
 
     def _run_waiting(self, now: float, force: bool = False) -> None:
-        for sysid in list(self._waiting):
-            smp = self._waiting[sysid]
-            v = self.vehicles[sysid]
-            att = v.attitude
-            # wait (briefly) only for an ATTITUDE stream that exists and lags this sample
-            ready = (not self.use_attitude or force or att is None or att.t >= smp.t
-                     or now >= self._wait_deadline[sysid])
-            if not ready:
-                continue
+        waiting = self._waiting
+        wait_all = self.use_attitude and not force
+        for sysid in list(waiting):
+            if wait_all:
+                # wait (briefly) only for an ATTITUDE stream that exists and lags this sample
+                att = self.vehicles[sysid].attitude
+                if att is not None and not (att.t >= waiting[sysid].t or now >= self._wait_deadline[sysid]):
+                    continue
             self._dispatch_sample(sysid)
 
     def _dispatch_sample(self, sysid: int) -> None:
@@ -442,19 +444,16 @@ class Guard:
         self._wait_deadline.pop(sysid, None)
         v = self.vehicles[sysid]
         if self.use_attitude:
-            self._attach_attitude(v, smp)
+            # the nearest ATTITUDE in time (the newer on a tie), extrapolated
+            best, prev = v.attitude, v.attitude_prev
+            if best is None:
+                best = prev
+            elif prev is not None and abs(prev.t - smp.t) < abs(best.t - smp.t):
+                best = prev
+            if best is not None:
+                smp.attitude = best.at(smp.t)
+                smp.att_t = best.t
         self.dispatch("sample", v, smp)
-
-    def _attach_attitude(self, v: VehicleState, smp: Sample) -> None:
-        best, prev = v.attitude, v.attitude_prev  # the nearest in time (the newer on a tie), extrapolated
-        if best is None:
-            best = prev
-        elif prev is not None and abs(prev.t - smp.t) < abs(best.t - smp.t):
-            best = prev
-        if best is None:
-            return
-        smp.attitude = best.at(smp.t)
-        smp.att_t = best.t
 
     def idle(self, now: float) -> None:
         """Deadlines and periodic work when no event came (called by the loop)."""
@@ -509,7 +508,8 @@ class Guard:
                 v.ref_problem = None
                 v.ref = ref
                 v.ref_t = v.clock.now(wall)
-            self.dispatch("reference", v, sp, ref, wall)
+            if self._hooks["reference"]:
+                self.dispatch("reference", v, sp, ref, wall)
             self.dispatch("forwarded", v, sp, wall)
 
     def _telemetry(self, items) -> list:
@@ -604,18 +604,20 @@ class Guard:
             v.clock.update(t, wall)
             if v.ref is not None and v.ref_t is None:
                 v.ref_t = t  # a setpoint that came before the vehicle clock was known
+            p, vel = (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz)
             geo = self.geo.get(sysid)
             if geo is None:
                 geo = self.geo[sysid] = VehicleGeo()
-            geo.on_local_position(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz))
+            geo.on_local_position(t, p, vel)
             if state_hooks:
                 self.dispatch("state", v, msg, wall)
-            if sysid in self._waiting:
+            waiting = self._waiting
+            if sysid in waiting:
                 self._dispatch_sample(sysid)  # the previous sample: on what it has
+            ref = v.ref
             # a target the vehicle holds without a stream (an ArduPilot goto) stays fresh
-            ref_t = t if v.ref is not None and self._holds.get(sysid) else v.ref_t
-            self._waiting[sysid] = Sample(t, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), wall,
-                                          v.ref, ref_t)
+            ref_t = t if ref is not None and self._holds.get(sysid) else v.ref_t
+            waiting[sysid] = Sample(t, p, vel, wall, ref, ref_t)
             self._wait_deadline[sysid] = wall + self.opts.attitude_wait
 
     def _geo_message(self, v: VehicleState, mid: int, msg) -> None:

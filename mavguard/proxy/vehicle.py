@@ -51,9 +51,10 @@ class VehicleClock:
         while len(h) > 2 and wall - h[0][0] > self.WINDOW:
             h.popleft()
         if len(h) >= 2:
-            dw = h[-1][0] - h[0][0]
+            w0, t0 = h[0]
+            dw = wall - w0  # h[-1] is (wall, t)
             if dw > 0.2:
-                self.speed = max(1e-3, (h[-1][1] - h[0][1]) / dw)
+                self.speed = max(1e-3, (t - t0) / dw)
 
     def now(self, wall: float) -> Optional[float]:
         if self.t is None:
@@ -74,7 +75,8 @@ class RateMeter:
     def add(self, t: float) -> None:
         q = self._t
         q.append(t)
-        while q and t - q[0] > self.window:
+        window = self.window
+        while q and t - q[0] > window:
             q.popleft()
 
     def span(self) -> float:
@@ -88,7 +90,7 @@ class RateMeter:
         return (len(q) - 1) / (q[-1] - q[0])
 
 
-@dataclass
+@dataclass(slots=True)
 class AttitudeSample:
     t: float
     angles: tuple  # roll, pitch, yaw
