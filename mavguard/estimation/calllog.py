@@ -28,6 +28,7 @@ restart); ``to_calls(log) == calls`` element for element, to the bit.
 from __future__ import annotations
 
 import math
+from operator import itemgetter
 
 from dataclasses import dataclass
 from typing import Optional
@@ -43,6 +44,7 @@ RESTART = -1  # ev_ref of a restart
 
 
 _NAN6 = (np.nan,) * 6  # the attitude row of a sample without one
+_NAN3 = (np.nan,) * 3  # a reference row without the field
 
 
 def _row(x) -> np.ndarray:
@@ -105,44 +107,48 @@ class CallLog:
     @classmethod
     def from_calls(cls, calls) -> "CallLog":
         """From ``Engine.run`` items (None: a restart).  References are tabled by identity."""
-        table: dict[int, int] = {}
-        rows: list = []
-
-        def ref_index(ref: Reference) -> int:
-            i = table.get(id(ref))
-            if i is None:
-                i = table[id(ref)] = len(rows)
-                rows.append(ref)
-            return i
-
-        # the rows as they come (tuples or arrays), converted by one np.array per column
-        t, p, v, att, ref, ev_t, ev_ref, ev_before = [], [], [], [], [], [], [], []
-        no_att = _NAN6
+        # one pass sorts the calls (a replay's are 100,000 and more); the columns are then
+        # taken by C-level maps and converted by one np.array each
+        samples: list = []
+        seq: list = []  # the reference of each sample and each report, in call order
+        ev_t, ev_obj, ev_before = [], [], []  # ev_obj: the report's reference, None for a restart
+        nan = np.nan
+        add_sample, add_seq = samples.append, seq.append
         for c in calls:
             if c is None:
-                ev_t.append(np.nan)
-                ev_ref.append(RESTART)
-                ev_before.append(len(t))
-            elif c[0] is FORWARDED or c[0] == FORWARDED:
+                ev_t.append(nan)
+                ev_obj.append(None)
+                ev_before.append(len(samples))
+                continue
+            c0 = c[0]
+            if c0 is FORWARDED or c0 == FORWARDED:
                 te = c[2] if len(c) > 2 else None
-                ev_t.append(np.nan if te is None else float(te))
-                ev_ref.append(ref_index(c[1]))
-                ev_before.append(len(t))
+                ev_t.append(nan if te is None else float(te))
+                ev_obj.append(c[1])
+                ev_before.append(len(samples))
+                add_seq(c[1])
             else:
-                t.append(c[0])
-                p.append(c[1])
-                v.append(c[2])
-                a = c[4]
-                att.append(no_att if a is None else a[:6])
-                ref.append(ref_index(c[3]))
-        log = cls(np.array([_row(r.position) for r in rows]).reshape(-1, 3),
-                  np.array([_row(r.velocity) for r in rows]).reshape(-1, 3),
-                  np.array([_row(r.acceleration) for r in rows]).reshape(-1, 3),
+                add_sample(c)
+                add_seq(c[3])
+        # the table in order of first appearance (a dict keeps its keys' first insertion)
+        first = {id(r): r for r in seq}
+        pos = {k: i for i, k in enumerate(first)}
+        rows = list(first.values())
+        no_att = _NAN6
+        att = [no_att if a is None else a[:6] for a in map(itemgetter(4), samples)]
+        nan3 = _NAN3
+        log = cls(np.array([nan3 if r.position is None else r.position for r in rows], dtype=float).reshape(-1, 3),
+                  np.array([nan3 if r.velocity is None else r.velocity for r in rows], dtype=float).reshape(-1, 3),
+                  np.array([nan3 if r.acceleration is None else r.acceleration for r in rows],
+                           dtype=float).reshape(-1, 3),
                   np.array([np.nan if r.yaw is None else float(r.yaw) for r in rows]),
-                  np.array(t, dtype=float), np.array(p, dtype=float).reshape(-1, 3),
-                  np.array(v, dtype=float).reshape(-1, 3),
-                  np.array(att, dtype=float).reshape(-1, 6), np.array(ref, dtype=np.int64),
-                  np.array(ev_t, dtype=float), np.array(ev_ref, dtype=np.int64),
+                  np.array(list(map(itemgetter(0), samples)), dtype=float),
+                  np.array(list(map(itemgetter(1), samples)), dtype=float).reshape(-1, 3),
+                  np.array(list(map(itemgetter(2), samples)), dtype=float).reshape(-1, 3),
+                  np.array(att, dtype=float).reshape(-1, 6),
+                  np.array([pos[id(r)] for r in map(itemgetter(3), samples)], dtype=np.int64),
+                  np.array(ev_t, dtype=float),
+                  np.array([RESTART if r is None else pos[id(r)] for r in ev_obj], dtype=np.int64),
                   np.array(ev_before, dtype=np.int64))
         log._refs = {i: r for i, r in enumerate(rows)}
         return log
