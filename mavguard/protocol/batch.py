@@ -10,12 +10,16 @@ arrays instead of one ``split`` per frame, with the same rules as ``frames.split
   CRC_EXTRA is handed to ``split`` itself, which decides for it;
 * ``decode(sel, cls)`` gives the messages of frames ``sel`` as ``messages`` objects,
   MAVLink 2's zero-truncated payloads padded as ``Message.from_payload`` pads them (a
-  class with its own ``from_payload``, PARAM_VALUE's and STATUSTEXT's strings, through it).
+  class with its own ``from_payload``, PARAM_VALUE's and STATUSTEXT's strings, through it);
+  ``records(sel, cls)`` the same fields as named tuples, for a reader that reads them by name.
 
 It decides nothing about what the frames mean: that is the guard's.
 """
 
 from __future__ import annotations
+
+from collections import namedtuple
+from itertools import repeat
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -24,7 +28,7 @@ from .crc import CRC_EXTRA, TABLE
 from .frames import Frame, split
 from .messages import Message
 
-__all__ = ["FrameArray", "PAD"]
+__all__ = ["FrameArray", "PAD", "record_type"]
 
 #: zero bytes the caller leaves after the data: header and payload gathers never leave the buffer
 PAD = 320
@@ -39,6 +43,22 @@ _x = np.arange(1 << 16, dtype=np.uint32)
 _c1 = (_x >> 8) ^ _T8[_x & 0xFF]
 _T16 = ((_c1 >> 8) ^ _T8[_c1 & 0xFF]).astype(np.uint16)
 del _x, _c1
+
+
+_RECORDS: dict = {}
+
+
+def record_type(cls):
+    """A named tuple with the fields of the message class ``cls`` (in its wire order) and
+    its ``MSG_ID`` and ``NAME``: what ``FrameArray.records`` makes."""
+    r = _RECORDS.get(cls)
+    if r is None:
+        if cls.from_payload.__func__ is not Message.from_payload.__func__:
+            raise TypeError(f"{cls.__name__} converts its fields (from_payload): decode it")
+        r = namedtuple(f"{cls.__name__}Record", cls.__slots__)
+        r.MSG_ID, r.NAME = cls.MSG_ID, cls.NAME
+        _RECORDS[cls] = r
+    return r
 
 
 def rows(B: np.ndarray, start: np.ndarray, width: int) -> np.ndarray:
@@ -146,6 +166,18 @@ class FrameArray:
             fp = cls.from_payload
             return [fp(data[k:k + size]) for k in range(0, len(data), size)]
         return [cls(*t) for t in st.iter_unpack(data)]
+
+    def records(self, sel: np.ndarray, cls) -> list:
+        """The payloads of frames ``sel`` as ``record_type(cls)`` named tuples: the fields
+        ``decode`` gives, by the same struct, for a reader that only reads them by name
+        (a tuple is made in a quarter of the time of the frozen dataclass)."""
+        if sel.size == 0:
+            return []
+        st = cls._STRUCT
+        size = st.size
+        M = rows(self.B, self.off[sel] + self.hl[sel], size).copy()
+        M[np.arange(size) >= self.plen[sel][:, None]] = 0  # MAVLink 2 truncation: pad
+        return list(map(tuple.__new__, repeat(record_type(cls)), st.iter_unpack(M.tobytes())))
 
     def frame(self, k: int) -> bytes:
         o = int(self.off[k])

@@ -24,7 +24,8 @@ The whole tlog is read into memory and indexed at once (``protocol.batch``): the
 records chained by their lengths, every frame checked as ``split`` checks it, the
 file ending where ``TlogReader`` would stop (with its reason), and only the frames of
 the ids the guard reads (``Guard.VEHICLE_INTEREST``, setpoints) decoded, into events
-that carry their messages; the others are counted.
+that carry their messages (ATTITUDE, LOCAL_POSITION_NED and the setpoints as named
+tuples of their fields, ``RECORDS``); the others are counted.
 
 MCAP (mavguard's ``--record``): frames by channel, read in the order they were
 written (the order the guard handled them); a ``/mavlink/forwarded_to_vehicle`` frame
@@ -43,7 +44,7 @@ import numpy as np
 from ..protocol.batch import FrameArray
 from ..protocol.errors import ProtocolError
 from ..protocol.frames import Frame, parse_frame, split
-from ..protocol.messages import DECODERS, Heartbeat, SetPositionTargetLocalNed, decode
+from ..protocol.messages import DECODERS, Attitude, Heartbeat, LocalPositionNed, SetPositionTargetLocalNed, decode
 from ..proxy.clock import seconds
 from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram
 from ..proxy.guard import VEHICLE_INTEREST
@@ -58,6 +59,10 @@ SETPOINT = SetPositionTargetLocalNed.MSG_ID
 #: identity when the MCAP metadata names it)
 GUARD_IDENTITY = (255, 191)
 BATCH = 4096  # events handed to the guard at a time
+#: the messages a tlog's events carry as ``protocol.batch.record_type`` named tuples (the
+#: same fields, made in a quarter of the time): the high-rate telemetry and the setpoints,
+#: which the guard and the detect stage read field by field
+RECORDS = frozenset((Attitude.MSG_ID, LocalPositionNed.MSG_ID, SETPOINT))
 
 
 class ReplayError(ValueError):
@@ -197,37 +202,43 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
     guard_sp = sp & (link == 3) & (fr.sysid == GUARD_IDENTITY[0]) & (fr.compid == GUARD_IDENTITY[1])
     wanted = np.isin(fr.msgid, np.array(sorted(VEHICLE_INTEREST))) & ~sp
     take = np.flatnonzero((wanted | sp) & keep)
-    # decode what the guard reads, one message class at a time; then the events in file order
-    msgs = np.empty(R, object)
-    for mid in np.unique(fr.msgid[take]).tolist():
-        sel = take[fr.msgid[take] == mid]
-        msgs[sel] = fr.decode(sel, DECODERS[mid])
+    # decode what the guard reads, one message class at a time (the high-rate telemetry, which
+    # the guard reads field by field, as named tuples of the same fields); then the events in
+    # file order
+    mid_t = fr.msgid[take]
+    M = [None] * take.size  # the messages of the frames ``take``
+    for mid in np.unique(mid_t).tolist():
+        at = np.flatnonzero(mid_t == mid)
+        sel = take[at]
+        dec = fr.records(sel, DECODERS[mid]) if mid in RECORDS else fr.decode(sel, DECODERS[mid])
+        for i, m in zip(at.tolist(), dec):
+            M[i] = m
     repl = np.flatnonzero(same) + 1  # the forwarded forms: (their bytes, decoded) by original
     sent = dict(zip((repl - 1).tolist(), zip([fr.frame(k) for k in repl.tolist()],
-                                             fr.decode(repl, SetPositionTargetLocalNed))))
+                                             fr.records(repl, SetPositionTargetLocalNed))))
     kind = np.where(sp, np.where(guard_sp, 2, 0), 1)[take].tolist()
     W = wall[take]
     T, TNS = W.tolist(), (W * 1e9).astype(np.int64).tolist()  # int(w * 1e9), as the live stamps
     signed = fr.signed[take].tolist()
-    mid_l, sys_l, comp_l = fr.msgid[take].tolist(), fr.sysid[take].tolist(), fr.compid[take].tolist()
-    M = msgs[take].tolist()
+    mid_l, sys_l, comp_l = mid_t.tolist(), fr.sysid[take].tolist(), fr.compid[take].tolist()
     K = take.tolist()
+    VD, TM, GD, SP, GS = VehicleDatagram, Telemetry, GcsDatagram, Setpoint, GuardSetpoint
     for a in range(0, len(K), BATCH):
+        b = min(a + BATCH, len(K))
         batch = []
         add = batch.append
-        for j in range(a, min(a + BATCH, len(K))):
-            kd = kind[j]
+        for kd, t, tns, mid, sy, co, m, k, sg in zip(kind[a:b], T[a:b], TNS[a:b], mid_l[a:b], sys_l[a:b],
+                                                     comp_l[a:b], M[a:b], K[a:b], signed[a:b]):
             if kd == 1:
-                add(VehicleDatagram(T[j], TNS[j], None, (Telemetry(mid_l[j], sys_l[j], comp_l[j], M[j]),)))
+                add(VD(t, tns, None, (TM(mid, sy, co, m),)))
             elif kd == 0:
-                fw = sent.get(K[j])
-                s = Setpoint(None, M[j], signed[j]) if fw is None else Setpoint(None, M[j], signed[j], *fw)
-                add(GcsDatagram(T[j], TNS[j], None, [s]))
+                fw = sent.get(k)
+                add(GD(t, tns, None, [SP(None, m, sg) if fw is None else SP(None, m, sg, *fw)]))
             else:
-                add(GuardSetpoint(T[j], TNS[j], M[j]))
+                add(GS(t, tns, m))
         yield batch
         if progress is not None:
-            progress(int(fr.off[K[min(a + BATCH, len(K)) - 1]]))
+            progress(int(fr.off[K[b - 1]]))
     if progress is not None:
         progress(info.size)
 
