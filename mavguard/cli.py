@@ -21,30 +21,69 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Optional
 
-from .commands import add_design, add_identify, add_sim
-from .demo import add_parser as add_demo
-from .evaluate.cli import add_parser as add_evaluate
 from .options import EXIT_USAGE, UserError, fail
-from .proxy.daemon import add_parser as add_proxy
-from .replay.cli import add_parser as add_replay
-
-#: the commands in the order ``mavguard --help`` lists them
-COMMANDS = (add_sim, add_design, add_identify, add_proxy, add_demo, add_replay, add_evaluate)
 
 
-def build_parser() -> argparse.ArgumentParser:
+# each command's module is imported only when its parser is built: all of them for
+# ``mavguard --help``, only its own to run a command (a replay's start is its imports)
+def _sim(sub):
+    from .commands import add_sim
+    add_sim(sub)
+
+
+def _design(sub):
+    from .commands import add_design
+    add_design(sub)
+
+
+def _identify(sub):
+    from .commands import add_identify
+    add_identify(sub)
+
+
+def _proxy(sub):
+    from .proxy.daemon import add_parser
+    add_parser(sub)
+
+
+def _demo(sub):
+    from .demo import add_parser
+    add_parser(sub)
+
+
+def _replay(sub):
+    from .replay.cli import add_parser
+    add_parser(sub)
+
+
+def _evaluate(sub):
+    from .evaluate.cli import add_parser
+    add_parser(sub)
+
+
+#: the commands by name, in the order ``mavguard --help`` lists them
+COMMANDS = {"sim": _sim, "design": _design, "identify": _identify, "proxy": _proxy, "demo": _demo,
+            "replay": _replay, "evaluate": _evaluate}
+
+
+def build_parser(only: Optional[str] = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of the command ``only`` alone (the same parser for
+    its arguments)."""
     p = argparse.ArgumentParser(prog="mavguard", description=(
         "MAVLink middleware that detects, estimates and cancels attacks on a UAV's desired "
         "trajectory (Pan et al.)."))
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for add in COMMANDS:
-        add(sub)
+    for name, add in COMMANDS.items():
+        if only is None or name == only:
+            add(sub)
     return p
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -79,5 +79,9 @@ def crc_extra_table(dialects: Iterable[str] = ("common", "ardupilotmega")) -> Ma
     return MappingProxyType(table)
 
 
-#: Default table (common + ardupilotmega), read-only.
-CRC_EXTRA: Mapping[int, int] = crc_extra_table()
+#: Default table (common + ardupilotmega), read-only.  ardupilotmega.xml includes
+#: common.xml, and its generated module holds every message of common's (with the same
+#: CRC_EXTRA, or ``crc_extra_table`` of both would raise): reading it alone gives the
+#: same table without importing a second dialect module at every start
+#: (tests/protocol/test_frames.py checks the two are equal).
+CRC_EXTRA: Mapping[int, int] = crc_extra_table(("ardupilotmega",))

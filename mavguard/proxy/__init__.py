@@ -20,8 +20,20 @@ Modules:
 See docs/proxy.md and docs/architecture.md.
 """
 
-from .guard import Guard, GuardOptions
-from .links import LinkError, open_link, parse_url
-from .loop import Forwarder, StopFlag
-
 __all__ = ["Guard", "GuardOptions", "Forwarder", "StopFlag", "LinkError", "open_link", "parse_url"]
+
+
+def __getattr__(name: str):
+    # the names above, each imported from its module on first use: what imports one stage
+    # or the guard alone (a replay) does not open the socket modules
+    if name in ("Guard", "GuardOptions"):
+        from . import guard as mod
+    elif name in ("LinkError", "open_link", "parse_url"):
+        from . import links as mod
+    elif name in ("Forwarder", "StopFlag"):
+        from . import loop as mod
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(mod, name)
+    globals()[name] = value
+    return value

@@ -18,6 +18,7 @@ from mavguard.protocol import (
     LocalProtocolError,
     RemoteProtocolError,
     build_frame,
+    crc_extra_table,
     frames,
     join,
     parse_frame,
@@ -181,6 +182,12 @@ def test_truncated_frame_at_end_is_garbage(cut):
     assert type(items[0]) is Frame and items[0].raw == first
     assert len(items) == 2 and type(items[1]) is Garbage
     assert items[1].reason is GarbageReason.TRUNCATED
+
+
+def test_crc_extra_is_common_and_ardupilotmega():
+    """The default table is read from ardupilotmega alone (it includes common): the same
+    table as both dialects read together."""
+    assert dict(CRC_EXTRA) == dict(crc_extra_table(("common", "ardupilotmega")))
 
 
 def test_unknown_msgid_passes_with_unknown_crc():
