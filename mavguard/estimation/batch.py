@@ -115,6 +115,10 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     index, the next call index, and whether the run stopped short (nothing to run, or a
     clip ended it), after which ``run_log`` steps FAST_MIN samples before trying again."""
     cfg = engine.cfg
+    if engine.loop is not None:
+        # the autopilot's velocity loop (velloop.py: its integrator, anti-windup and
+        # limits) is evaluated by step() alone, one sample at a time
+        return k0, e0, True
     T, evb, evr, evt, with_att, R_all = lists
     t_prev = engine.t
     dt = T[k0] - t_prev

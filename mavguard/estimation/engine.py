@@ -64,6 +64,7 @@ from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
 from .noise import NoiseEstimate
+from .velloop import VelocityLoop
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -152,6 +153,9 @@ class Engine:
         self.detector = Detector(config.detector, config.sigma_p, config.rate, float(np.min(m.kp)))
         self.sys = StackedSystem(m, self.uio, self.interval, self.rao, self.kf)
         self.terms = ControlTerms(m.kp, m.kv)
+        # the autopilot's velocity loop beyond Eq. 5 (PX4: I, D and the velocity limits;
+        # velloop.py, section 15), or None: Eq. 5 alone
+        self.loop = VelocityLoop.of(m, m.kd_lp)
         self.comp = Compensator(config.compensation, config.rho, config.phi, config.u_max)
         self._engages = config.compensation != "none"
         self._engage_at = tuple(config.engage_threshold.tolist())
@@ -222,14 +226,24 @@ class Engine:
             return ref.shifted(da=u)  # no position to offset: nothing better to do
         return ref.shifted(dp=u / self.model.kp)
 
-    def _expected(self, x, terms) -> np.ndarray:
-        """Eq. 5 for the setpoint in force at the vehicle, less what the envelope clips.
+    def _command(self, x, terms, c) -> np.ndarray:
+        """The command of the setpoint ``terms`` at state ``x``: Eq. 5, plus the velocity
+        loop's terms (15.1) where the vehicle has one (``c``: its state at the sample)."""
+        u = control(x, terms)
+        if c is None:
+            return u
+        lim = self.loop.limit(x, terms)
+        return self.loop.executed(u + c if lim is None else u + c + lim)
+
+    def _expected(self, x, terms, c=None) -> np.ndarray:
+        """Eq. 5 for the setpoint in force at the vehicle (with the velocity loop's terms,
+        ``_command``), less what the envelope clips.
 
         The vehicle executes sat(u_fwd + F_a); with the current estimate the clipped
         excess is s = (u_fwd + F_hat) - sat(u_fwd + F_hat), and the estimators are fed
         u_fwd - s so that their model saturates where the vehicle does.
         """
-        u = control(x, terms)
+        u = self._command(x, terms, c)
         env = self.cfg.envelope
         if env is None:
             return u
@@ -239,7 +253,7 @@ class Engine:
         # what must saturate (discounted, the model clipped a vehicle under a steady bias
         # attack that was not clipped)
         det = self.detector
-        e = env.excess(u + (self.F_hat if (self.comp.on or det.evidence or det.attack) else self.F_ev))
+        e = self._excess = env.excess(u + (self.F_hat if (self.comp.on or det.evidence or det.attack) else self.F_ev))
         return u if e is None else u - e
 
     def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
@@ -292,25 +306,35 @@ class Engine:
             self.restart()
             restarted = True
         rt = self.terms.of(ref)
-        u_0 = control(x, rt)  # what the GCS's setpoint commands   (5)
+        loop = self.loop
+        if self.t is None:
+            fwd = self._in_force(t)
+            ft = rt if fwd is None else self.terms.of(fwd)
+            c = None if loop is None else loop.start(x, ft)
+        else:
+            dt = t - self.t
+            fwd = self._in_force(self.t + 0.5 * dt)
+            ft = None if fwd is None else self.terms.of(fwd)
+            c0 = None if loop is None else loop.c
+            c = None if loop is None else loop.step(dt, x, in_force_or(ft, rt))
+        u_0 = self._command(x, rt, c)  # what the GCS's setpoint commands   (5), (15.1)
         env = self.cfg.envelope
         s_0 = None if env is None else env.excess(u_0)
         if s_0 is not None:
             u_0 = u_0 - s_0  # as the vehicle can follow it: the lag and the ISMSC take what it flies
         if self.t is None:
-            fwd = self._in_force(t)
-            u_fwd = self._expected(x, rt if fwd is None else self.terms.of(fwd))
+            u_fwd = self._expected(x, ft, c)
             w = np.concatenate((x, u_fwd, u_0, _ONE))
             X = self.X = self.sys.initial(x, u_fwd, u_0)
             dt = 0.0
         else:
-            dt = t - self.t
-            fwd = self._in_force(self.t + 0.5 * dt)
-            ft = None if fwd is None else self.terms.of(fwd)
             # the command over the step, at both ends, for the setpoint in force
             w0 = self._w
-            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev))
-            u_fwd = self._expected(x, in_force_or(ft, rt))
+            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
+            self._excess = None
+            u_fwd = self._expected(x, in_force_or(ft, rt), c)
+            if loop is not None:
+                loop.anti_windup(dt, u_fwd, self._excess)
             w = np.concatenate((x, u_fwd, u_0, _ONE))
             X = self.X = self.sys.advance(self.X, dt, w0, w, attitude)
         self.t = t

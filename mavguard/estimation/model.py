@@ -141,6 +141,7 @@ class VehicleModel:
     structure: str = "paper"
     ki: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity-loop integral gain [1/s^2]
     kd: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity-loop derivative gain [1]
+    kd_lp: float = 5.0  # the derivative's low-pass cutoff [Hz] (PX4 MPC_VELD_LP; velloop.py)
     vel_max: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))  # (horizontal, up, down) [m/s]
     accel_max_xy: float = np.inf  # horizontal acceleration limit of the shaping (ArduPilot) [m/s^2]
     jerk_max_xy: float = np.inf  # horizontal jerk limit of the shaping (ArduPilot) [m/s^3]
@@ -155,8 +156,8 @@ class VehicleModel:
         self.ki = as_vector(self.ki, 3, "ki")
         self.kd = as_vector(self.kd, 3, "kd")
         self.vel_max = np.asarray(self.vel_max, dtype=float).reshape(3)
-        if np.any(self.ki < 0) or np.any(self.kd < 0) or np.any(~(self.vel_max > 0)):
-            raise ShapeError("ki and kd must be >= 0 and vel_max > 0")
+        if np.any(self.ki < 0) or np.any(self.kd < 0) or np.any(~(self.vel_max > 0)) or not self.kd_lp >= 0:
+            raise ShapeError("ki and kd must be >= 0, vel_max > 0 and kd_lp >= 0")
         if np.any(self.kp <= 0) or np.any(self.kv <= 0):
             raise ShapeError("kp and kv must be positive (the paper's Kp = -diag(kp), Kv = -diag(kv))")
         self.D = as_matrix(self.D, (6, None), "D")

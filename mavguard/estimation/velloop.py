@@ -1,0 +1,206 @@
+"""The autopilot's velocity loop beyond Eq. 5: PX4's integral and derivative terms and
+its velocity limits (docs/theory.md, section 15).
+
+PX4's position controller (PositionControl.cpp, ``_positionControl`` and
+``_velocityControl``) is a cascade
+
+    v_sp = sat(v_ff + P_pos (p_sp - p))                       (limits MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/_DN)
+    a_sp = a_ff + P_vel (v_sp - v) + I - D v'_f,  I' = I_vel (v_sp - v)
+
+with v'_f the velocity's derivative low-passed at MPC_VELD_LP.  Without the limits,
+the I and the D terms it is Eq. 5 with kp = P_pos P_vel and kv = P_vel, so the guard
+writes the command as
+
+    u = Eq. 5 (x, ref) + c_lim (x, ref) + c,    c = I - kd v'_f               (15.1)
+
+where c_lim = kv (sat(v_sp) - v_sp) is nonzero only while a limit cuts and c, the
+loop's own state, is the same for every setpoint evaluated at one sample (the
+vehicle's integrator integrates what the vehicle was sent, the setpoint in force).
+Both I and v'_f are functions of the telemetry and of the setpoints in force only,
+so they are known inputs to the linear chain: the chain stays the one of Eq. 5 with
+the command it is fed corrected by (15.1).
+
+Discretised exactly for the telemetry's piecewise-linear velocity between samples
+(step h, filter time constant tau_d = 1 / (2 pi MPC_VELD_LP)):
+
+    v'_f,k = a v'_f,k-1 + (1 - a) (v_k - v_k-1) / h,   a = exp(-h / tau_d)     (15.2)
+    I_k    = I_k-1 + ki h (e_k-1 + e_k) / 2,           e = v_sp - v            (15.3)
+
+(the trapezoid is exact for e linear over the step).  Where the setpoint runs no
+velocity loop on an axis (an acceleration alone: PX4's velocity error is NaN there,
+``_addIfNotNanVector`` leaves a_ff alone and the integrator holds), c is 0 on that
+axis and I holds; with neither a horizontal position nor a horizontal velocity,
+PX4 resets the horizontal integrator (MulticopterPositionControl::Run,
+``resetIntegralXY``), and so does the loop here.
+
+PX4 also bounds |I_z| <= g and runs anti-windup where the thrust saturates; both
+happen where the vehicle cannot produce the demand (``anti_windup``).  The loop is
+evaluated by ``Engine.step`` only, one sample at a time: the batch path (batch.py)
+steps every sample of an engine with a loop.
+
+The structures "paper" and "ardupilot" (whose velocity loop runs on a shaped target,
+not modelled yet) have no loop: ``VelocityLoop.of`` returns None and the engine
+evaluates Eq. 5 alone, bit for bit as before.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+
+GRAVITY = 9.80665  # PX4's CONSTANTS_ONE_G: the bound on |I_z|
+
+
+class VelocityLoop:
+    """The loop's state (I, v'_f and the last sample's v and e) and its equations."""
+
+    def __init__(self, model, d_lp_hz: float):
+        self.kpp = np.asarray(model.kp, float) / np.asarray(model.kv, float)  # P_pos
+        self.kv = np.asarray(model.kv, float)
+        self.ki = np.asarray(model.ki, float)
+        self.kd = np.asarray(model.kd, float)
+        vm = np.asarray(model.vel_max, float)
+        self.vel_xy, self.vel_up, self.vel_dn = float(vm[0]), float(vm[1]), float(vm[2])
+        self.tau_d = 1.0 / (2.0 * math.pi * d_lp_hz) if d_lp_hz > 0 else 0.0
+        self._alpha: dict = {}
+        self.reset()
+
+    @classmethod
+    def of(cls, model, d_lp_hz: float = 5.0) -> Optional["VelocityLoop"]:
+        """The loop of ``model`` (a VehicleModel), or None where (15.1) is Eq. 5."""
+        if model.structure != "px4":
+            return None
+        if not (np.any(np.asarray(model.ki) > 0) or np.any(np.asarray(model.kd) > 0)
+                or np.any(np.isfinite(model.vel_max))):
+            return None
+        return cls(model, d_lp_hz)
+
+    def reset(self) -> None:
+        self.I = np.zeros(3)
+        self.vd = np.zeros(3)
+        self.c = np.zeros(3)
+        self._v: Optional[np.ndarray] = None
+        self._e: Optional[np.ndarray] = None
+        self.on_last = np.ones(3)
+
+    def alpha(self, h: float) -> float:
+        """a = exp(-h / tau_d) of (15.2)."""
+        a = self._alpha.get(h)
+        if a is None:
+            a = math.exp(-h / self.tau_d) if self.tau_d > 0 else 0.0
+            if len(self._alpha) > 64:
+                self._alpha.clear()
+            self._alpha[h] = a
+        return a
+
+    # -- the velocity setpoint and its limits --------------------------------------
+    def v_sp(self, x: np.ndarray, terms: tuple) -> np.ndarray:
+        """v_sp before the limits: v_ff + P_pos (p_sp - p) on the axes with a position
+        (Eq. 5's terms: -kp or 0, p_sp, kv or 0, v_sp, ...); one sample or rows."""
+        nkp, p_sp, _, v_ff = terms[:4]
+        return v_ff + (nkp / self.kv) * (x[..., :3] - p_sp)
+
+    def on(self, terms: tuple) -> np.ndarray:
+        """The axes whose velocity loop runs for this setpoint (1.0 / 0.0)."""
+        return (terms[2] != 0).astype(float)
+
+    def limit(self, x: np.ndarray, terms: tuple) -> Optional[np.ndarray]:
+        """c_lim of (15.1) for one sample, None where no limit cuts: kv (sat(v_sp) - v_sp)
+        with PX4's limits, the horizontal one by ControlMath::constrainXY (the position
+        part first, then as much of the feed-forward as fits)."""
+        vs = self.v_sp(x, terms)
+        nkp, _, kvm, v_ff = terms[:4]
+        v0x, v0y = float(vs[0] - v_ff[0]), float(vs[1] - v_ff[1])  # the position part
+        sx, sy, sz = float(vs[0]), float(vs[1]), float(vs[2])
+        out_x, out_y, out_z = sx, sy, min(max(sz, -self.vel_up), self.vel_dn)
+        if kvm[0] != 0 and math.hypot(sx, sy) > self.vel_xy:
+            out_x, out_y = constrain_xy(v0x, v0y, sx - v0x, sy - v0y, self.vel_xy)
+        if kvm[2] == 0:
+            out_z = sz
+        if out_x == sx and out_y == sy and out_z == sz:
+            return None
+        return self.kv * np.array((out_x - sx, out_y - sy, out_z - sz))
+
+    # -- the loop's state ----------------------------------------------------------
+    def error(self, x: np.ndarray, terms: tuple) -> np.ndarray:
+        """e = v_sp - v on the axes whose loop runs, else 0 (the limits applied where they
+        cut: one sample)."""
+        e = self.v_sp(x, terms) - x[..., 3:]
+        lim = self.limit(x, terms)
+        if lim is not None:
+            e = e + lim / self.kv
+        return e * self.on(terms)
+
+    def start(self, x: np.ndarray, terms: tuple) -> np.ndarray:
+        """The first sample (or after a restart): I = 0, v'_f = 0, c = 0."""
+        self.reset()
+        self._v = x[3:].copy()
+        self._e = self.error(x, terms)
+        return self.c
+
+    def step(self, h: float, x: np.ndarray, terms: tuple) -> np.ndarray:
+        """Advance (15.2), (15.3) over a step of ``h`` to sample ``x`` with the setpoint in
+        force ``terms``; returns c of (15.1) at the sample."""
+        a = self.alpha(h)
+        v = x[3:]
+        # v'_f,k = a v'_f,k-1 + (1 - a) (v_k - v_k-1) / h   (15.2)
+        self.vd = a * self.vd + (1.0 - a) * (v - self._v) / h
+        e = self.error(x, terms)
+        on = self.on(terms)
+        # I_k = I_k-1 + ki h (e_k-1 + e_k) / 2   (15.3), held where the loop does not run
+        I = self.I + self.ki * (0.5 * h) * (self._e + e) * on
+        if on[0] == 0 and on[1] == 0:
+            I[0] = I[1] = 0.0  # resetIntegralXY
+        I[2] = min(max(I[2], -GRAVITY), GRAVITY)
+        self.I, self._v, self._e, self.on_last = I, v.copy(), e, on
+        self.c = (I - self.kd * self.vd) * on
+        return self.c
+
+    def anti_windup(self, h: float, produced: np.ndarray, s: Optional[np.ndarray]) -> None:
+        """PX4's anti-windup on the integration of the step just made, for the command in
+        force: the demand (``executed``'s last input) and the acceleration the vehicle
+        produces of it (``produced``: (15.4), less what the envelope clips, ``s``).
+        Horizontally the tracking anti-windup e_xy -= (2 / kv) (a_sp,xy - a_prod,xy)
+        where the produced acceleration falls short (|a_sp,xy| > |a_prod,xy|,
+        ``acc_limited_xy``); vertically the error is dropped where it would drive the
+        thrust further into its limit (PositionControl::_velocityControl).  Taken from
+        the next step on: the command of this sample used I before the correction, as
+        PX4's does."""
+        if h <= 0:
+            return
+        d = self.demand
+        e = self._e.copy()
+        if d[0] * d[0] + d[1] * d[1] > produced[0] * produced[0] + produced[1] * produced[1]:
+            e[:2] = e[:2] - (2.0 / self.kv[:2]) * (d[:2] - produced[:2])
+        if s is not None and ((s[2] > 0.0 and e[2] >= 0.0) or (s[2] < 0.0 and e[2] <= 0.0)):
+            e[2] = 0.0
+        if (e == self._e).all():
+            return
+        # the step's half of (15.3) taken with the corrected error
+        self.I = self.I + self.ki * (0.5 * h) * (e - self._e) * self.on_last
+        self.I[2] = min(max(self.I[2], -GRAVITY), GRAVITY)
+        self._e = e
+        self.c = (self.I - self.kd * self.vd) * self.on_last
+
+
+def constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float) -> tuple:
+    """ControlMath::constrainXY (PX4 src/lib/controllib... ControlMath.cpp): |v0 + v1| <=
+    vmax with v0 (the position part) prioritised, then as much of v1 as fits."""
+    sx, sy = v0x + v1x, v0y + v1y
+    if math.hypot(sx, sy) <= vmax:
+        return sx, sy
+    n0 = math.hypot(v0x, v0y)
+    if n0 >= vmax:
+        return v0x / n0 * vmax, v0y / n0 * vmax
+    if math.hypot(v1x - v0x, v1y - v0y) < 0.001:
+        return (v0x / n0 * vmax, v0y / n0 * vmax) if n0 > 0 else (0.0, 0.0)
+    n1 = math.hypot(v1x, v1y)
+    if n0 < 0.001:
+        return v1x / n1 * vmax, v1y / n1 * vmax
+    ux, uy = v1x / n1, v1y / n1
+    m = ux * v0x + uy * v0y
+    c = v0x * v0x + v0y * v0y - vmax * vmax
+    s = -m + math.sqrt(m * m - c)
+    return v0x + ux * s, v0y + uy * s

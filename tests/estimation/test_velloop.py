@@ -1,0 +1,104 @@
+"""The guard's model of PX4's velocity loop (mavguard/estimation/velloop.py, docs/theory.md
+section 15) against the mock's PX4 controller (sitl_mock/px4.py), two implementations
+written from PX4's PositionControl.cpp that share no code."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavguard.estimation.model import ControlTerms, Reference, VehicleModel
+from mavguard.estimation.velloop import VelocityLoop, constrain_xy
+from sitl_mock import px4 as mock_px4
+from sitl_mock.dynamics import Setpoint, make_plant
+
+
+def _px4_model(g) -> VehicleModel:
+    xy, z = g["MPC_XY_VEL_P_ACC"], g["MPC_Z_VEL_P_ACC"]
+    return VehicleModel(kp=[g["MPC_XY_P"] * xy] * 2 + [g["MPC_Z_P"] * z], kv=[xy, xy, z], structure="px4",
+                        ki=[g["MPC_XY_VEL_I_ACC"]] * 2 + [g["MPC_Z_VEL_I_ACC"]],
+                        kd=[g["MPC_XY_VEL_D_ACC"]] * 2 + [g["MPC_Z_VEL_D_ACC"]],
+                        vel_max=[g["MPC_XY_VEL_MAX"], g["MPC_Z_VEL_MAX_UP"], g["MPC_Z_VEL_MAX_DN"]],
+                        kd_lp=g["MPC_VELD_LP"])
+
+
+def _fly(setpoints, seconds: float):
+    """The mock's PX4 x500 flying ``setpoints(t)``; every 20 ms (50 Hz telemetry) the
+    guard's loop is stepped on the true state: the largest |c_guard - c_vehicle| per axis
+    and the largest |c_vehicle| (c = I - kd v'_f, the vehicle's own integrator and
+    filtered velocity derivative)."""
+    plant = make_plant("px4", None, position=(0.0, 0.0, -5.0), yaw=0.0)
+    ctl = plant.controller
+    model = _px4_model(ctl.param_values())
+    loop, terms = VelocityLoop.of(model, model.kd_lp), ControlTerms(model.kp, model.kv)
+    dt, k, cur, started = 0.002, 0, None, False
+    err, size = np.zeros(3), np.zeros(3)
+    while k * dt < seconds:
+        sp = setpoints(k * dt)
+        if sp is not cur:
+            plant.set_setpoint(sp)
+            cur = sp
+        plant.step(dt)
+        k += 1
+        if k % 10:
+            continue
+        st = plant.state
+        x = np.array(list(st.position) + list(st.velocity))
+        tr = terms.of(Reference(sp.position, sp.velocity, sp.acceleration))
+        if not started:
+            loop.start(x, tr)
+            started = True
+            continue
+        c = loop.step(0.02, x, tr)
+        c_vehicle = np.array(ctl.velocity_integral) - loop.kd * np.array(ctl._vel_dot)
+        err = np.maximum(err, np.abs(c - c_vehicle))
+        size = np.maximum(size, np.abs(c_vehicle))
+    return err, size
+
+
+HOLD = Setpoint(position=(0.0, 0.0, -5.0))
+
+
+@pytest.mark.parametrize("name, setpoints", [
+    ("3 m step", lambda t: HOLD if t < 1.0 else Setpoint(position=(3.0, 0.0, -5.0))),
+    ("velocity dash and stop", lambda t: HOLD if t < 1.0 else (
+        Setpoint(velocity=(2.0, 1.0, 0.0)) if t < 5.0 else Setpoint(velocity=(0.0, 0.0, 0.0)))),
+    ("climb", lambda t: HOLD if t < 1.0 else Setpoint(position=(0.0, 0.0, -7.0))),
+])
+def test_the_loop_follows_the_vehicles_integrator_and_derivative(name, setpoints):
+    err, size = _fly(setpoints, 8.0)
+    # the vehicle's own terms reach tens of cm/s^2; the guard's, from 50 Hz samples of
+    # the state, follow them to within what the 500 Hz loop's discretisation leaves
+    assert size.max() > 0.05, (name, size)
+    assert err.max() < 0.05 and err.max() < 0.5 * size.max(), (name, err, size)
+
+
+def test_paper_and_loopless_vehicles_have_no_loop():
+    assert VelocityLoop.of(VehicleModel()) is None
+    assert VelocityLoop.of(VehicleModel(structure="px4")) is None  # no I, no D, no limit: Eq. 5
+    assert VelocityLoop.of(VehicleModel(structure="px4", ki=[0.4, 0.4, 2.0])) is not None
+    assert VelocityLoop.of(VehicleModel(structure="ardupilot", ki=[0.4, 0.4, 2.0])) is None
+
+
+def test_constrain_xy_agrees_with_the_mocks():
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        v0 = rng.normal(0.0, 6.0, 2) * (rng.random() > 0.1)
+        v1 = rng.normal(0.0, 6.0, 2) * (rng.random() > 0.1)
+        vmax = float(rng.uniform(0.5, 12.0))
+        a = constrain_xy(v0[0], v0[1], v1[0], v1[1], vmax)
+        b = mock_px4._constrain_xy(tuple(v0), tuple(v1), vmax)
+        assert np.allclose(a, b, atol=1e-12), (v0, v1, vmax, a, b)
+        assert math.hypot(*a) <= vmax * (1 + 1e-12) or math.hypot(*(v0 + v1)) <= vmax
+
+
+def test_the_descent_limit_cuts_the_command():
+    m = VehicleModel(kp=[1.71, 1.71, 4.0], kv=[1.8, 1.8, 4.0], structure="px4", vel_max=[12.0, 3.0, 1.5])
+    loop, terms = VelocityLoop.of(m), ControlTerms(m.kp, m.kv)
+    x = np.array([0.0, 0.0, -5.0, 0.0, 0.0, 0.0])
+    # a 2 m descent: v_sp,z = 1.0 x 2 = 2 m/s, limited to MPC_Z_VEL_MAX_DN 1.5
+    lim = loop.limit(x, terms.of(Reference(position=(0.0, 0.0, -3.0))))
+    assert lim is not None and np.allclose(lim, [0.0, 0.0, 4.0 * (1.5 - 2.0)])
+    assert loop.limit(x, terms.of(Reference(position=(1.0, 0.0, -5.5)))) is None
