@@ -182,3 +182,8 @@ class FrameArray:
     def frame(self, k: int) -> bytes:
         o = int(self.off[k])
         return bytes(self.buf[o:o + int(self.length[k])])
+
+    def frames(self, sel: np.ndarray) -> list:
+        """``frame(k)`` for each k in ``sel``."""
+        buf = self.buf
+        return [bytes(buf[o:o + n]) for o, n in zip(self.off[sel].tolist(), self.length[sel].tolist())]

@@ -192,9 +192,10 @@ def guard_calls(stream, use_attitude: bool = True, config=None) -> tuple[dict, l
                 pauses[e.get("reason", "?")] = pauses.get(e.get("reason", "?"), 0) + 1
             if e["event"] == "reference_unusable":
                 probs[e.get("reason", "?")] = probs.get(e.get("reason", "?"), 0) + 1
-        vehicles[sysid] = VehicleCalls(sysid, v.name, CallLog.from_calls(calls), {
+        log = CallLog.from_calls(calls)
+        vehicles[sysid] = VehicleCalls(sysid, v.name, log, {
             "telemetry_samples": v.samples,
-            "estimated": sum(1 for c in calls if c is not None and c[0] is not FORWARDED),
+            "estimated": len(log),  # the steps
             "out_of_order": v.out_of_order, "reboots": v.reboots,
             "setpoints": v.setpoints, "setpoints_unusable": v.setpoints_unusable,
             "mode_last": v.mode, "armed_last": v.armed}, pauses, probs)

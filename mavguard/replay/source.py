@@ -214,8 +214,7 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
         for i, m in zip(at.tolist(), dec):
             M[i] = m
     repl = np.flatnonzero(same) + 1  # the forwarded forms: (their bytes, decoded) by original
-    sent = dict(zip((repl - 1).tolist(), zip([fr.frame(k) for k in repl.tolist()],
-                                             fr.records(repl, SetPositionTargetLocalNed))))
+    sent = dict(zip((repl - 1).tolist(), zip(fr.frames(repl), fr.records(repl, SetPositionTargetLocalNed))))
     kind = np.where(sp, np.where(guard_sp, 2, 0), 1)[take].tolist()
     W = wall[take]
     T, TNS = W.tolist(), (W * 1e9).astype(np.int64).tolist()  # int(w * 1e9), as the live stamps
