@@ -100,8 +100,8 @@ def run_log(engine, log: CallLog) -> RunResult:
             j, e, stopped = _run(engine, log, tab, X6, lists, k, e, res)
             if j < m and stopped:
                 # after a run that could not start or was cut short, step a few samples
-                # before trying again; at the noise estimate's update, only that one
-                hold = 1 if stopped == "update" else engine.FAST_MIN
+                # before trying again
+                hold = engine.FAST_MIN
         if j == k:
             res.put(k, engine.step(T[k], X6[k, :3], X6[k, 3:], tab.ref(lists[5][k]), log.attitude(k)))
             j = k + 1
@@ -132,8 +132,9 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     nz = engine.noise
     if nz is not None and not nz.estimated:
         return k0, e0, True  # the first samples, until the first estimate: step() makes it
-    # the noise estimate is updated after the first sample at or past its time (noise.py):
-    # the run ends before it, and step() makes the update
+    # the noise estimate is updated after the first sample at or past its time (noise.py),
+    # after that sample's conclusion, as in step(): the run ends with that sample and makes
+    # the update after it (the thresholds and the widening change from the next sample on)
     nz_next = nz.next_t - 1e-9 if nz is not None and nz.next_t is not None else math.inf
     # the steps of the run, and for each the setpoint in force over it (the last one
     # sent up to its middle, as step() takes them off the queue) at its start and end
@@ -151,10 +152,6 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
             if e1 < ne and evb[e1] == k:
                 break  # a restart before sample k: step() handles it
         tk = T[k]
-        if tk >= nz_next:
-            if k == k0:
-                return k0, e0, "update"  # the update's sample: step() makes it
-            break
         if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
             break
         for q in range(e, e1):
@@ -170,6 +167,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         gcs_prev = gcs
         e, t_last = e1, tk
         k += 1
+        if tk >= nz_next:
+            break  # the update's sample: the last of the run
     m = len(ends)
     if m < engine.FAST_MIN:
         return k0, e0, True
@@ -254,8 +253,6 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     else:
         engine.F_ev = Fh[m - 1]
     res.put_many(k0, Tr, flags, compd, on, Fh, uc, EP, x_tilde, r, up, lo, sig)
-    if nz is not None:
-        nz.push_rows(Tr, Xm)
     q = m - 1
     engine.X = Xs[q].copy()
     engine.t, engine.F_hat = float(Tr[q]), Fh[q]
@@ -267,6 +264,12 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     engine.fwd = None if f is None else tab.ref(f)
     engine._events = [(te, tab.ref(i)) for te, i in pend]
     engine.last = res.output(k0 + q)
+    if nz is not None:
+        # step()'s noise block after the run's samples: only the last can be the update's
+        nz.push_rows(Tr, Xm)
+        t_q = float(Tr[q])
+        if nz.due(t_q) and nz.update(t_q):
+            engine.set_noise(nz.sigma_p, nz.sigma_v)
     return k0 + m, e_next, stop < len(ends)
 
 
