@@ -108,10 +108,10 @@ class Commands:
             self._send_param(p)
             return
         if mid == M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM:
+            # PX4 ignores it (mavlink_receiver.cpp: "REQUEST_DATA_STREAM is deprecated, please
+            # use SET_MESSAGE_INTERVAL instead"); ArduPilot: _on_request_data_stream
             if isinstance(self.face, ArduPilotFace) and self._for_us(m.target_system, m.target_component):
-                rate = m.req_message_rate if m.start_stop else 0
-                for g in self.face.group_for_stream_id(m.req_stream_id):
-                    self.params.set(f"SR0_{g}", rate)
+                self._on_request_data_stream(m)
             return
         if mid == M.MAVLINK_MSG_ID_TIMESYNC:
             if m.tc1 == 0:
@@ -374,17 +374,7 @@ class Commands:
         if cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             if nan(p[0]) or nan(p[1]):
                 return M.MAV_RESULT_DENIED
-            mid, iv = int(p[0]), float(p[1])
-            if mid not in STREAMABLE:
-                return M.MAV_RESULT_UNSUPPORTED
-            if iv == 0:
-                self._interval_override.pop(mid, None)
-            elif iv < 0:
-                self._interval_override[mid] = 0
-            else:
-                self._interval_override[mid] = int(iv)
-            self.update_stream_rates()
-            return M.MAV_RESULT_ACCEPTED
+            return self._set_message_interval(p[0], p[1])
         if cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             if nan(p[0]):
                 return M.MAV_RESULT_DENIED
@@ -411,6 +401,65 @@ class Commands:
             self._send(self._build(M.MAVLINK_MSG_ID_HOME_POSITION))
             return M.MAV_RESULT_ACCEPTED
         return None
+
+    # stream rates -------------------------------------------------------------------------
+    # Both autopilots keep one interval per message and let the last request win: a
+    # SET_MESSAGE_INTERVAL replaces the message's interval, and on ArduPilot a
+    # REQUEST_DATA_STREAM re-initialises the interval of every message of its group
+    # (so it replaces an earlier SET_MESSAGE_INTERVAL of those messages, and the other way round).
+    def _on_request_data_stream(self, m) -> None:
+        """ArduPilot GCS_Common.cpp GCS_MAVLINK::handle_request_data_stream: start_stop 0 stops,
+        1 starts at req_message_rate, anything else is ignored; MAV_DATA_STREAM_ALL sets every
+        stream but PARAMS; each stream's rate goes to its SRx_ parameter (streamRates[], set,
+        not saved) and initialise_message_intervals_for_stream sets the interval of each of its
+        messages to get_interval_for_stream (1000 / rate ms, integer: faces.group_rates)."""
+        if m.start_stop == 0:
+            rate = 0
+        elif m.start_stop == 1:
+            rate = m.req_message_rate
+        else:
+            return
+        groups = self.face.group_for_stream_id(m.req_stream_id)
+        for g in groups:
+            self.params.set(f"SR0_{g}", rate)
+            for mid in self.face.GROUPS[g][1]:
+                self._interval_override.pop(mid, None)  # set_ap_message_interval replaces it
+        if groups:
+            self.update_stream_rates()
+
+    def _set_message_interval(self, p1: float, p2: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL, each autopilot's way."""
+        if isinstance(self.face, ArduPilotFace):
+            # GCS_Common.cpp GCS_MAVLINK::set_message_interval((uint32_t)param1, (int32_t)param2):
+            # 0 the default (the message's stream rate), -1 stop, below 1000 us 1 ms, above 60 s
+            # 60 s, else interval_us / 1000 ms (integer); FAILED for a message it cannot send
+            mid, iv = int(p1), int(p2)
+            if mid not in STREAMABLE:
+                return M.MAV_RESULT_FAILED
+            if iv == 0:
+                if not any(mid in msgs for _sid, msgs in self.face.GROUPS.values()):
+                    return M.MAV_RESULT_FAILED  # get_default_interval_for_mavlink_message_id
+                self._interval_override.pop(mid, None)
+            elif iv == -1:
+                self._interval_override[mid] = 0
+            else:
+                ms = 1 if iv < 1000 else 60000 if iv > 60_000_000 else iv // 1000
+                self._interval_override[mid] = ms * 1000
+        else:
+            # PX4 mavlink_receiver.cpp MavlinkReceiver::set_message_interval (roundf(param1)):
+            # HEARTBEAT and a message without a stream FAILED; interval < 0 stops the stream,
+            # > 0 sets rate 1e6 / interval, 0 the default rate of the link's mode
+            mid, iv = int(round(p1)), float(p2)
+            if mid == M.MAVLINK_MSG_ID_HEARTBEAT or mid not in STREAMABLE:
+                return M.MAV_RESULT_FAILED
+            if iv < -0.00001:
+                self._interval_override[mid] = 0
+            elif iv > 0.00001:
+                self._interval_override[mid] = int(iv)
+            else:
+                self._interval_override.pop(mid, None)
+        self.update_stream_rates()
+        return M.MAV_RESULT_ACCEPTED
 
     def _takeoff(self, alt: float) -> int:
         if not self.armed:

@@ -281,12 +281,18 @@ class ArduPilotFace(Face):
                       (lambda _, p=port: v.update_stream_rates()) if port == 0 else None)
 
     def group_rates(self, t: ParamTable) -> dict[int, float]:
-        """Message id -> Hz from the SR0_* parameters (the link is SERIAL0)."""
+        """Message id -> Hz from the SR0_* parameters (the link is SERIAL0).
+
+        As ArduPilot's GCS_Common.cpp GCS_MAVLINK::get_interval_for_stream: the interval is
+        1000 / rate ms in integer arithmetic (3 Hz: 333 ms), 0 (not sent) for rate 0; the Hz
+        returned is that interval's, so that the scheduler's 1e6 / Hz is the firmware's."""
         out = {}
         for g, (_, msgs) in self.GROUPS.items():
-            rate = t.get(f"SR0_{g}")
+            rate = int(t.get(f"SR0_{g}"))
+            ms = 1000 // rate if rate > 0 else 0
+            hz = 1000.0 / ms if ms > 0 else 0.0
             for mid in msgs:
-                out[mid] = max(out.get(mid, 0.0), rate)
+                out[mid] = max(out.get(mid, 0.0), hz)
         return out
 
     def group_for_stream_id(self, stream_id: int) -> list[str]:

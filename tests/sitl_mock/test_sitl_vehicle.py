@@ -302,7 +302,7 @@ def test_px4_stream_rates_on_the_vehicle_clock():
     assert lpn_times(g.run(2.0)) == []
     assert g.command(511, 32, 0) == M.MAV_RESULT_ACCEPTED  # back to the default
     assert len(lpn_times(g.run(3.0))) == 3
-    assert g.command(511, 12345, 1000) == M.MAV_RESULT_UNSUPPORTED
+    assert g.command(511, 12345, 1000) == M.MAV_RESULT_FAILED  # PX4 set_message_interval: no such stream
 
 
 def test_ardupilot_streams_request_data_stream_and_srx():
