@@ -25,11 +25,20 @@ the vehicle 1 wall second to react); below ``warn_fraction`` of the target (defa
 50 %) it warns -- STATUSTEXT and log, at most every 10 wall seconds: the noise
 thresholds and the estimator's intensities assume the configured rate, and at a
 few Hz the attitude lag can no longer be followed.
+
+A ground station asks for rates too, with the same requests, and the autopilot keeps
+the last one: ``rates.RateMerger`` (on the GCS link, in front of the forwarding loop)
+forwards a GCS request that would lower one of these streams asking for the guard's
+rate instead, with ``merge`` deciding; a higher request passes and is remembered here,
+so that asking again (after a reboot, or a drop) asks for the higher of the two and
+never lowers what the GCS was given.  Counted per vehicle (``describe``), the first
+rewrite of a vehicle logged (``gcs_rate_merged``); docs/proxy.md, "Rates".
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from collections import deque
 from typing import Optional
 
 from mavguard.protocol.build import command_long, request_data_stream, set_message_interval
@@ -38,6 +47,7 @@ from mavguard.protocol.messages import Attitude, LocalPositionNed
 
 from .autopilot import AUTOPILOT_ARDUPILOT
 from .guard import VEHICLE
+from .rates import STREAM_ALL, RateRequest, effective_rate
 from .vehicle import VehicleState
 
 __all__ = ["TelemetryStage", "MSG_LOCAL_POSITION_NED", "MSG_ATTITUDE"]
@@ -61,6 +71,13 @@ class _Requests:
     warned_at: float = -1e9
     geo_at: Optional[float] = None  # guard clock of the last origin / home request
     geo_count: int = 0
+    # what the GCS asked for (the guard asks for the higher of its need and these):
+    gcs_interval: dict = field(default_factory=dict)  # msgid -> SET_MESSAGE_INTERVAL param2 (us)
+    gcs_stream: dict = field(default_factory=dict)  # stream id -> REQUEST_DATA_STREAM Hz (0: stopped)
+    gcs_requests: int = 0  # GCS rate requests for the guard's streams
+    gcs_rewritten: int = 0
+    gcs_refused: int = 0  # would have been rewritten, but signed without the guard's key
+    gcs_logged: set = field(default_factory=set)  # the notice kinds logged for this vehicle
 
 
 class TelemetryStage:
@@ -77,6 +94,7 @@ class TelemetryStage:
         self.geo_tries = geo_tries
         self.guard = None
         self._req: dict[int, _Requests] = {}
+        self._notices: deque = deque()  # GCS requests rewritten / refused: logged at the tick
 
     def attach(self, guard) -> None:
         self.guard = guard
@@ -91,29 +109,129 @@ class TelemetryStage:
         st = self._state(v)
         st.at = None  # a rebooted autopilot forgot the rates: ask again
         st.geo_at, st.geo_count = None, 0  # and its EKF may have another origin
+        st.gcs_interval.clear()  # and what the GCS had asked for (a GCS that cares asks again)
+        st.gcs_stream.clear()
 
     def describe(self, v: VehicleState, doc: dict) -> None:
-        doc["rate_requests"] = self._state(v).count
-        doc["origin_requests"] = self._state(v).geo_count
+        st = self._state(v)
+        doc["rate_requests"] = st.count
+        doc["origin_requests"] = st.geo_count
+        doc["gcs_rate_requests"] = st.gcs_requests
+        doc["gcs_rate_requests_rewritten"] = st.gcs_rewritten
+        doc["gcs_rate_requests_refused"] = st.gcs_refused
 
     def messages(self) -> list[int]:
         return [MSG_LOCAL_POSITION_NED] + ([MSG_ATTITUDE] if self.use_attitude else [])
 
+    def streams(self) -> list[int]:
+        """ArduPilot's stream groups holding ``messages``."""
+        return [STREAM_POSITION] + ([STREAM_EXTRA1] if self.use_attitude else [])
+
+    def interval_us(self) -> int:
+        """The interval the guard asks for (SET_MESSAGE_INTERVAL)."""
+        return int(round(1e6 / self.rate))
+
+    def stream_hz(self) -> int:
+        """The rate the guard asks for (REQUEST_DATA_STREAM: an integer Hz)."""
+        return max(1, int(round(self.rate)))
+
+    # -- a GCS's rate requests (rates.RateMerger, on the hot path) ------------------------
+    def merge(self, vehicles: list, req: RateRequest):
+        """What to ask for instead of the GCS's request ``req`` to ``vehicles`` (those it
+        addresses): the interval (us) or the rate (Hz) to put in its place, None to forward
+        it as it is.  Remembers what the GCS asked for, so that ``_ask`` never lowers it."""
+        if req.kind == "interval":
+            mid = req.message_id
+            if mid not in self.messages():
+                return None
+            lower = False
+            for v in vehicles:
+                st = self._state(v)
+                st.gcs_requests += 1
+                st.gcs_interval[mid] = req.interval_us
+                r = effective_rate(v.autopilot, req.interval_us)
+                lower = lower or r is None or r < self.rate * (1 - 1e-6)
+            return self.interval_us() if lower else None
+        if req.start_stop not in (0, 1):
+            return None  # ArduPilot ignores it
+        mine = self.streams()
+        sids = mine if req.stream_id == STREAM_ALL else [req.stream_id] if req.stream_id in mine else []
+        if not sids:
+            return None
+        hz = req.rate_hz if req.start_stop == 1 else 0
+        for v in vehicles:
+            st = self._state(v)
+            st.gcs_requests += 1
+            for sid in sids:
+                st.gcs_stream[sid] = hz
+                if req.stream_id == STREAM_ALL:
+                    # ALL re-initialises every group's messages, their intervals included
+                    for mid in self.messages():
+                        st.gcs_interval.pop(mid, None)
+                else:
+                    msgs = {STREAM_POSITION: MSG_LOCAL_POSITION_NED, STREAM_EXTRA1: MSG_ATTITUDE}
+                    st.gcs_interval.pop(msgs[sid], None)
+        return self.stream_hz() if hz < self.stream_hz() else None
+
+    def counted(self, vehicles: list, kind: str, req: RateRequest, detail: str) -> None:
+        """A GCS request ``kind`` ("rewritten" or "refused"): counted now, logged once per
+        vehicle and kind at the next tick."""
+        for v in vehicles:
+            st = self._state(v)
+            if kind == "rewritten":
+                st.gcs_rewritten += 1
+            else:
+                st.gcs_refused += 1
+            if kind not in st.gcs_logged:
+                st.gcs_logged.add(kind)
+                self._notices.append((kind, v.sysid, detail))
+
+    def _log_notices(self) -> None:
+        g = self.guard
+        while self._notices:
+            kind, sysid, detail = self._notices.popleft()
+            v = g.vehicles.get(sysid) if sysid is not None else None
+            if kind == "rewritten":
+                g.event("gcs_rate_merged", f"mavguard: a GCS rate request would lower the telemetry the guard "
+                        f"needs; forwarded at the guard's rate ({detail}); counted, logged once",
+                        "notice", v, detail=detail)
+            elif kind == "refused":
+                g.event("gcs_rate_not_merged", f"mavguard: a GCS rate request lowers the telemetry the guard "
+                        f"needs and cannot be rewritten: {detail}", "warning", v, statustext=True, detail=detail)
+            else:
+                g.log({"event": "rate_merge_error", "error": detail})
+
     def _ask(self, v: VehicleState, now: float, why: str) -> None:
         g = self.guard
         comp = v.compid if v.compid is not None else 1
-        if v.autopilot == AUTOPILOT_ARDUPILOT:
-            hz = max(1, int(round(self.rate)))
-            streams = [STREAM_POSITION] + ([STREAM_EXTRA1] if self.use_attitude else [])
-            for sid in streams:
-                g.send(VEHICLE, request_data_stream(v.sysid, comp, sid, hz, True))
-            how = f"REQUEST_DATA_STREAM {streams} at {hz} Hz"
-        else:
-            iv = int(round(1e6 / self.rate))
-            for mid in self.messages():
-                g.send(VEHICLE, set_message_interval(v.sysid, comp, mid, iv))
-            how = f"SET_MESSAGE_INTERVAL {self.messages()} every {iv} us"
         st = self._state(v)
+        if v.autopilot == AUTOPILOT_ARDUPILOT:
+            need = self.stream_hz()
+            asked = []
+            for sid in self.streams():
+                hz = max(need, st.gcs_stream.get(sid, 0))  # never below what the GCS asked for
+                g.send(VEHICLE, request_data_stream(v.sysid, comp, sid, hz, True))
+                asked.append(f"{sid}@{hz}")
+            how = (f"REQUEST_DATA_STREAM {self.streams()} at {need} Hz" if all(a.endswith(f"@{need}") for a in asked)
+                   else f"REQUEST_DATA_STREAM {', '.join(asked)} Hz")
+            # a REQUEST_DATA_STREAM resets its messages' intervals: a faster one the GCS set stays
+            for mid, iv in list(st.gcs_interval.items()):
+                r = effective_rate(v.autopilot, iv)
+                if r is not None and r > need:
+                    g.send(VEHICLE, set_message_interval(v.sysid, comp, mid, int(iv)))
+                    how += f", SET_MESSAGE_INTERVAL {mid} every {int(iv)} us (the GCS's)"
+        else:
+            need_iv = self.interval_us()
+            asked = []
+            for mid in self.messages():
+                iv = need_iv
+                r = effective_rate(v.autopilot, st.gcs_interval.get(mid, 0.0))
+                if r is not None and r > self.rate:
+                    iv = int(round(st.gcs_interval[mid]))  # the GCS's, faster
+                g.send(VEHICLE, set_message_interval(v.sysid, comp, mid, iv))
+                asked.append(f"{mid}@{iv}")
+            how = (f"SET_MESSAGE_INTERVAL {self.messages()} every {need_iv} us"
+                   if all(a.endswith(f"@{need_iv}") for a in asked) else f"SET_MESSAGE_INTERVAL {', '.join(asked)} us")
         st.at = now
         st.count += 1
         g.log({"event": "rate_request", "sysid": v.sysid, "autopilot": v.name, "why": why, "how": how,
@@ -125,7 +243,10 @@ class TelemetryStage:
             self._ask(v, wall, "first heartbeat" if st.count == 0 else "after reboot")
 
     def command_ack(self, v: VehicleState, msg, wall: float) -> None:
-        if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != MAV_RESULT_ACCEPTED:
+        o = self.guard.opts
+        ours = (getattr(msg, "target_system", 0) in (0, o.sysid)
+                and getattr(msg, "target_component", 0) in (0, o.compid))  # not the answer to a GCS's
+        if msg.command == MAV_CMD_SET_MESSAGE_INTERVAL and msg.result != MAV_RESULT_ACCEPTED and ours:
             self.guard.event("rate_refused", f"mavguard: rate request refused (result {msg.result})",
                              "warning", v, statustext=True, result=msg.result)
 
@@ -163,6 +284,8 @@ class TelemetryStage:
 
     def tick(self, now: float) -> None:
         g = self.guard
+        if self._notices:
+            self._log_notices()
         for v in list(g.vehicles.values()):
             if v.autopilot is None:
                 continue
