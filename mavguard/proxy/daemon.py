@@ -228,8 +228,8 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     compensate = CompensateStage(estimators, args.mode == "compensate", key, refresh=not args.no_refresh)
     alert = AlertStage(estimators, statustext=not args.no_statustext, warmup=cfg.detector.warmup)
     params = ParamsStage(cfg, estimators)
-    stages = [DetectStage(estimators), compensate,
-              TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests),
+    telemetry = TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests)
+    stages = [DetectStage(estimators), compensate, telemetry,
               params, alert, sig.stage, policy, StatusStage(estimators, args.status_interval)]
     if record is not None:
         stages.append(record)
@@ -239,6 +239,9 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     guard = Guard(opts, stages, recording=recording, log=log, use_attitude=cfg.telemetry.use_attitude, **kw)
     if not args.switch_interval > 0:
         raise UserError("--switch-interval must be positive")
+    if not args.no_rate_requests:  # a GCS's rate requests never lower the guard's streams (rates.py)
+        from .rates import RateLink, RateMerger
+        gcs = RateLink(gcs, RateMerger(telemetry).admit)
     # the loop rewrites through the envelope's clip: the guard's own setpoints stay inside it
     fwd = Forwarder(gcs, vehicle, guard, policy.compensation(compensate), pipeline=args.pipeline,
                     recording=recording,
