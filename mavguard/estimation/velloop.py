@@ -123,6 +123,17 @@ class VelocityLoop:
             return None
         return self.kv * np.array((out_x - sx, out_y - sy, out_z - sz))
 
+    def executed(self, a: np.ndarray) -> np.ndarray:
+        """The acceleration the thrust vector PX4 makes of the demand ``a`` produces (before
+        its limits): PositionControl::_accelerationControl tilts the body to (-a_x, -a_y, g)
+        (MPC_ACC_DECOUPLE, the default: the tilt does not follow the vertical demand) and
+        scales the collective thrust to the vertical demand, so the horizontal acceleration
+        produced is a_h (g - a_z) / g                                            (15.4)
+        (``demand`` keeps ``a`` for ``anti_windup``)."""
+        k = (GRAVITY - a[2]) / GRAVITY
+        self.demand = a
+        return np.array((a[0] * k, a[1] * k, a[2]))
+
     # -- the loop's state ----------------------------------------------------------
     def error(self, x: np.ndarray, terms: tuple) -> np.ndarray:
         """e = v_sp - v on the axes whose loop runs, else 0 (the limits applied where they

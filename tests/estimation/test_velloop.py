@@ -102,3 +102,32 @@ def test_the_descent_limit_cuts_the_command():
     lim = loop.limit(x, terms.of(Reference(position=(0.0, 0.0, -3.0))))
     assert lim is not None and np.allclose(lim, [0.0, 0.0, 4.0 * (1.5 - 2.0)])
     assert loop.limit(x, terms.of(Reference(position=(1.0, 0.0, -5.5)))) is None
+
+
+def test_an_engine_with_the_loop_steps_and_feeds_it_to_its_command():
+    from mavguard.config import GuardConfig
+    from mavguard.estimation.engine import Engine
+    from mavguard.estimation.gains import load_gains
+    from mavguard.paths import shipped
+
+    cfg = GuardConfig.load(str(shipped("guard.toml")))
+    gains = load_gains(shipped("gains/default.json"))
+    ec = cfg.engine_config(gains, compensation="none")
+    model = VehicleModel(kp=[1.71, 1.71, 4.0], kv=[1.8, 1.8, 4.0], structure="px4", ki=[0.4, 0.4, 2.0],
+                         kd=[0.2, 0.2, 0.0], vel_max=[12.0, 3.0, 1.5], lag=ec.model.lag)
+    from dataclasses import replace
+    eng = Engine(replace(ec, model=model))
+    assert eng.loop is not None
+    ref = Reference(position=(1.0, 0.0, -5.0))
+    x = np.array([0.0, 0.0, -5.0, 0.0, 0.0, 0.0])
+    for k in range(200):
+        t = 0.02 * k
+        x = x + 0.02 * np.array([x[3], x[4], x[5], 0.5, 0.0, -0.3 if k < 20 else 0.0])
+        eng.step(t, x[:3], x[3:], ref)
+    assert abs(eng.loop.I[0]) > 0.01 and abs(eng.loop.vd[0] - 0.5) < 0.01  # the loop ran on the samples
+    # the command is Eq. 5 plus the loop's terms, through (15.4)
+    tr = eng.terms.of(ref)
+    u = eng._command(x, tr, eng.loop.c)
+    from mavguard.estimation.model import control
+    a = control(x, tr) + eng.loop.c
+    assert np.allclose(u, [a[0] * (9.80665 - a[2]) / 9.80665, a[1] * (9.80665 - a[2]) / 9.80665, a[2]])
