@@ -281,6 +281,7 @@ def fly_pair(f: Flight, kind: str, tuning: dict, *, mode: str = "compensate", co
             "setpoints_tampered": att.result["attacker"], "pre_onset_s": round(pre, 4), "window_end": until,
             "detectors": dets, **_tracking(tr_a, tr_t, onset, until if onset is not None else None), "roc": roc,
             "stage_errors": att.result["stage_errors"] + twin.result["stage_errors"],
+            "estimator_errors": att.result.get("estimator_errors", 0) + twin.result.get("estimator_errors", 0),
             "end": att.result["end"], "twin_end": twin.result["end"],
             "proposed_flags_flown": att.result["false_attack_flags"]}
 

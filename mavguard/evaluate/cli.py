@@ -130,8 +130,10 @@ def run(args) -> int:
 
         suites.write_baseline_tuning(args, results)
     errors = sum(figures(r["records"])["stage_errors"] for r in results.values())
-    if errors:
-        print(f"mavguard: error: {errors} guard stage errors (see per_flight[].stage_error_lines)", file=sys.stderr)
+    est_errors = sum(figures(r["records"])["estimator_errors"] for r in results.values())
+    if errors or est_errors:
+        print(f"mavguard: error: {errors} guard stage errors (see per_flight[].stage_error_lines), "
+              f"{est_errors} estimator errors (the estimator paused: its figures measure nothing)", file=sys.stderr)
         return 1
     return 0
 
@@ -190,6 +192,6 @@ def _print(results: dict, args) -> None:
         ws = r["wall_s"]
         print(f"under an attack flag {100 * (f['attack_flag_time_fraction'] or 0):.1f} % of the time the detector "
               f"had a verdict, under an AUD flag {100 * (f['aud_flag_time_fraction'] or 0):.1f} %")
-        print(f"stage errors {f['stage_errors']}, guard's own setpoints {f['guard_setpoints']}, setpoints the "
+        print(f"stage errors {f['stage_errors']}, estimator errors {f['estimator_errors']}, guard's own setpoints {f['guard_setpoints']}, setpoints the "
               f"vehicle refused {f['setpoints_refused_by_vehicle']}, flights not landed {f['flights_not_landed']}; "
               f"wall per flight median {statistics.median(ws):.2f} s, max {max(ws):.2f} s")

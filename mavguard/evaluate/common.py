@@ -169,6 +169,7 @@ def figures(records: list) -> dict:
             "attack_flag_time_fraction": _share(records, "attack_flag_s"),
             "aud_flag_time_fraction": _share(records, "aud_flag_s"),
             "stage_errors": sum(r["stage_errors"] for r in records),
+            "estimator_errors": sum(r.get("estimator_errors", 0) for r in records),
             "setpoints_refused_by_vehicle": sum(r["mock"]["setpoints_rejected"] for r in records),
             "flights_not_landed": sum(1 for r in records if r["end"] != "landed"),
             "detection_rate": None, "delay_median_s": None, "delay_p95_s": None,

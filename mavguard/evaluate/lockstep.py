@@ -650,6 +650,8 @@ def _summarise(flight, gcs, guard, obs, log_lines, counts, rewrites_by_kind, tra
         "events": dict(sorted(ev_counts.items())),
         "notable_events": notable[:50],
         "stage_errors": guard.counters["stage_errors"],
+        # an estimator that raises pauses and flags nothing: a run with them measures nothing
+        "estimator_errors": sum(1 for x in log_lines if '"estimator_error"' in x),
         "stage_error_lines": stage_errors[:5],
         "fail_open_events": guard.counters["fail_open_events"],
         "tracking": {k: {"n": n, "mean_m": round(s / n, 4), "max_m": round(mx, 4)}

@@ -110,8 +110,9 @@ def run_attacks(args) -> int:
         for p in write_plots(doc, args.plots):
             print(f"wrote {p}")
     errors = sum(r["stage_errors"] for r in records)
-    if errors:
-        print(f"mavguard: error: {errors} guard stage errors", file=sys.stderr)
+    est_errors = sum(r.get("estimator_errors", 0) for r in records)
+    if errors or est_errors:
+        print(f"mavguard: error: {errors} guard stage errors, {est_errors} estimator errors", file=sys.stderr)
         return 1
     return 0
 
