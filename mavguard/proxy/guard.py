@@ -491,7 +491,8 @@ class Guard:
             wall = dg.wall
             v.setpoints += 1
             v.sp_signed = sp.signed
-            ref, why = sp.interpretation(v.autopilot, self.context(v, wall))
+            ctx = self.context(v, wall)
+            ref, why = sp.interpretation(v.autopilot, ctx)
             if not why.endswith("(rejected)"):
                 self._holds[v.sysid] = reference_holds(v.autopilot, ref)
             if ref is None:
@@ -507,7 +508,7 @@ class Guard:
                     self.event("reference_usable", "setpoints usable as a reference again", "info", v)
                 v.ref_problem = None
                 v.ref = ref
-                v.ref_t = v.clock.now(wall)
+                v.ref_t = ctx.t  # v.clock.now(wall)
             if self._hooks["reference"]:
                 self.dispatch("reference", v, sp, ref, wall)
             self.dispatch("forwarded", v, sp, wall)

@@ -48,18 +48,22 @@ class VehicleClock:
         self.t, self.wall = t, wall
         h = self._hist
         h.append((wall, t))
-        while len(h) > 2 and wall - h[0][0] > self.WINDOW:
+        window = self.WINDOW
+        while len(h) > 2 and wall - h[0][0] > window:
             h.popleft()
         if len(h) >= 2:
             w0, t0 = h[0]
             dw = wall - w0  # h[-1] is (wall, t)
             if dw > 0.2:
-                self.speed = max(1e-3, (t - t0) / dw)
+                speed = (t - t0) / dw
+                self.speed = speed if speed > 1e-3 else 1e-3  # max(1e-3, speed), NaN included
 
     def now(self, wall: float) -> Optional[float]:
-        if self.t is None:
+        t = self.t
+        if t is None:
             return None
-        return self.t + max(0.0, wall - self.wall) * self.speed
+        dw = wall - self.wall
+        return t + (dw if dw > 0.0 else 0.0) * self.speed  # max(0.0, dw), NaN included
 
 
 class RateMeter:
