@@ -48,15 +48,14 @@ class Track:
 
 def transitions(track: Track) -> list[dict]:
     """Where the (flag, compensated) pair changes: what the live guard alerts on."""
-    out = []
-    last = None
-    for k in range(track.n):
-        key = (int(track.flag[k]), bool(track.compensated[k]))
-        if key != last:
-            out.append({"t": float(track.t[k]), "flag": key[0], "name": FLAG_NAMES[key[0]],
-                        "compensated": key[1]})
-            last = key
-    return out
+    n = track.n
+    if not n:
+        return []
+    flag = np.asarray(track.flag)[:n].astype(np.int64)  # int() of each, as the keys compare
+    comp = np.asarray(track.compensated)[:n].astype(bool)
+    at = np.flatnonzero(np.r_[True, (flag[1:] != flag[:-1]) | (comp[1:] != comp[:-1])])
+    return [{"t": t, "flag": f, "name": FLAG_NAMES[f], "compensated": c}
+            for t, f, c in zip(np.asarray(track.t)[at].astype(float).tolist(), flag[at].tolist(), comp[at].tolist())]
 
 
 def onsets(track: Track) -> list[float]:
