@@ -54,6 +54,7 @@ MSG_REQUEST_DATA_STREAM = 66
 MSG_COMMAND_INT = 75
 MSG_COMMAND_LONG = 76
 RATE_IDS = frozenset((MSG_REQUEST_DATA_STREAM, MSG_COMMAND_INT, MSG_COMMAND_LONG))
+_LOW_IDS = RATE_IDS  # all below 256: the low byte of a v2 id, the id of a v1 one
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 STREAM_ALL = 0
 STREAM_POSITION = 6
@@ -201,12 +202,22 @@ class RateMerger:
         self.notices: deque = deque()  # (kind, sysid, detail): logged by the telemetry stage
 
     def admit(self, data: bytes) -> bytes:
-        ids = msgids(data)
-        if ids is not None:
-            for mid in ids:
-                if mid in RATE_IDS:
+        # the hot path's fast case: walk the headers, pass a datagram without a rate request
+        i, n = 0, len(data)
+        while i < n:
+            b = data[i]
+            if b == 0xFD and i + 10 <= n:
+                if data[i + 7] in _LOW_IDS and not data[i + 8] and not data[i + 9]:
                     break
+                i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            elif b == 0xFE and i + 6 <= n:
+                if data[i + 5] in _LOW_IDS:
+                    break
+                i += 8 + data[i + 1]
             else:
+                break  # not a clean run of frames: split decides
+        else:
+            if i == n:
                 return data
         if not self.telemetry.guard.vehicles:
             return data
