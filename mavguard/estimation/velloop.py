@@ -145,10 +145,19 @@ class VelocityLoop:
         return e * self.on(terms)
 
     def start(self, x: np.ndarray, terms: tuple) -> np.ndarray:
-        """The first sample (or after a restart): I = 0, v'_f = 0, c = 0."""
+        """The first sample, or the first after the engine restarted (a gap, a pause):
+        v'_f = 0, and I as it was.  The vehicle's integrator does not restart with the
+        guard's estimator: it holds what it integrated, and starting it again from 0
+        would read that as a steady attack."""
+        I = self.I
         self.reset()
+        self.I = I
         self._v = x[3:].copy()
         self._e = self.error(x, terms)
+        on = self.on_last = self.on(terms)
+        if on[0] == 0 and on[1] == 0:
+            self.I[0] = self.I[1] = 0.0  # resetIntegralXY
+        self.c = self.I * on
         return self.c
 
     def step(self, h: float, x: np.ndarray, terms: tuple) -> np.ndarray:
