@@ -16,7 +16,6 @@ samples make a run, the setpoints in force over each step (the queue rule of
 from __future__ import annotations
 
 import copy
-import math
 from typing import Optional
 
 import numpy as np
@@ -132,10 +131,6 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     nz = engine.noise
     if nz is not None and not nz.estimated:
         return k0, e0, True  # the first samples, until the first estimate: step() makes it
-    # the noise estimate is updated after the first sample at or past its time (noise.py),
-    # after that sample's conclusion, as in step(): the run ends with that sample and makes
-    # the update after it (the thresholds and the widening change from the next sample on)
-    nz_next = nz.next_t - 1e-9 if nz is not None and nz.next_t is not None else math.inf
     # the steps of the run, and for each the setpoint in force over it (the last one
     # sent up to its middle, as step() takes them off the queue) at its start and end
     ne, n_all = len(evt), len(T)
@@ -167,14 +162,23 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         gcs_prev = gcs
         e, t_last = e1, tk
         k += 1
-        if tk >= nz_next:
-            break  # the update's sample: the last of the run
     m = len(ends)
     if m < engine.FAST_MIN:
         return k0, e0, True
     Xm = X6[k0:k0 + m]
     if not np.all(np.isfinite(Xm)):
         return k0, e0, True
+    if nz is not None:
+        # the noise estimate's pushes and updates over the rows (it depends on the samples
+        # alone): the run goes through the updates that leave the noise in force as it is
+        # and ends with the sample of the first that changes it, whose update is made after
+        # that sample's conclusion, as in step() (the thresholds and the widening change
+        # from the next sample on)
+        r, nz_plan = nz.scan(log.t[k0:k0 + m], Xm)
+        if r < m:
+            m = r
+            Xm = Xm[:m]
+            del starts[m:], ends[m:]
     R = log.ref[k0:k0 + m]
     Xprev = np.vstack([engine._x[None, :], Xm[:-1]])  # the state at the start of each step
     rt = tab.at(R)
@@ -264,12 +268,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     engine.fwd = None if f is None else tab.ref(f)
     engine._events = [(te, tab.ref(i)) for te, i in pend]
     engine.last = res.output(k0 + q)
-    if nz is not None:
-        # step()'s noise block after the run's samples: only the last can be the update's
-        nz.push_rows(Tr, Xm)
-        t_q = float(Tr[q])
-        if nz.due(t_q) and nz.update(t_q):
-            engine.set_noise(nz.sigma_p, nz.sigma_v)
+    if nz is not None and nz.commit(nz_plan, m):
+        engine.set_noise(*nz.held)  # the last sample's update changed the noise in force
     return k0 + m, e_next, stop < len(ends)
 
 

@@ -374,8 +374,8 @@ class Engine:
         nz = self.noise
         if nz is not None:
             nz.push(t, x)
-            if nz.due(t) and nz.update(t):
-                self.set_noise(nz.sigma_p, nz.sigma_v)
+            if nz.due(t) and nz.update(t):  # the noise in force changed (noise.py's rule)
+                self.set_noise(*nz.held)
         self.last = out
         return out
 
@@ -390,7 +390,9 @@ class Engine:
         return P + coupling(self.err, u_0, a0), P
 
     def set_noise(self, sigma_p: float, sigma_v: float) -> None:
-        """The telemetry noise in force: max(configured, ``sigma_*``) (section 14).  The noise
+        """The telemetry noise in force: max(configured, ``sigma_*``), the estimate's held
+        value (``NoiseEstimate.held``: it changes only when the estimate has moved, section
+        14).  The noise
         bound n_bar(t) = noise_k sigma widens the interval bounds by what exceeds the
         configured one: its share of the expectation's error kp dn_p + kv dn_v (through B)
         and |L| dn (the observer's output injection), through the widening's own system;

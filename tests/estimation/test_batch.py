@@ -40,8 +40,10 @@ CONFIGS = {
     "lagaware-ismsc-noise": (RIGID_BODY, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, memory=0.2, rate=0.5),
                                                    "estimate_noise": True}),
     "rao-monitor-noise": (POINT_MASS, "none", {"estimate_noise": True}),
+    "rao-ismsc-noise": (POINT_MASS, "ismsc", {"model_error": ModelError(lag=0.3, sat=0.3, coupling=True),
+                                              "estimate_noise": True}),
 }
-NOISY = {"lagaware-ismsc-noise": (0.03, 0.06), "rao-monitor-noise": (0.02, 0.05)}
+NOISY = {"lagaware-ismsc-noise": (0.03, 0.06), "rao-monitor-noise": (0.02, 0.05), "rao-ismsc-noise": (0.02, 0.05)}
 
 
 def _config(name):
@@ -73,11 +75,16 @@ def _attitude(acc, prev, h, g=9.80665):
     return roll, pitch, 0.0, (roll - prev[0]) / h, (pitch - prev[1]) / h, 0.0
 
 
-def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
+def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0), calm: bool = False):
     """A closed loop the live engine (``step``) flies, its calls recorded: a double
     integrator whose achieved acceleration lags Eq. 5 on what the guard forwarded (the
     configured lag, clipped by the envelope), plus attacks and AUDs that start and stop.
-    Returns the calls (the list form of ``Engine.run``) and step's outputs."""
+    ``noise``: the telemetry's (sigma_p, sigma_v), or a function of the sample index that
+    gives them; ``calm``: the step length changes every 500 samples instead of 50, and
+    restarts, gaps, dropped and duplicate samples are ten times rarer and the clock never
+    goes back (runs long enough to cross the noise estimate's updates, which keep their
+    schedule across a restart).  Returns the calls (the list form of
+    ``Engine.run``) and step's outputs."""
     rng = np.random.default_rng(seed)
     eng = Engine(cfg)
     model, env = eng.model, eng.cfg.envelope
@@ -92,7 +99,7 @@ def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
         u = rng.random()
         if k % 40 == 0:
             kind = str(rng.choice(["p", "pv", "pva", "v", "pa"]))
-        if k % 50 == 25:
+        if k % (500 if calm else 50) == 25:
             dt = float(rng.choice([0.02, 0.02, 0.025, 0.01, 0.04]))
         if k % 60 == 30:
             with_att = bool(rng.random() < 0.7)
@@ -100,6 +107,8 @@ def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
             attack = np.zeros(3) if attack.any() else rng.uniform(-3, 3, 3)
         if k % 100 == 70:  # an AUD (Eq. 16's D dd, within its bounds) starts or stops
             aud = np.zeros(6) if aud.any() else model.D @ rng.uniform(model.dd_lower, model.dd_upper)
+        if calm and u > 0.975 and rng.random() > 0.1:
+            u = 0.5  # calm: the rare events ten times rarer
         if u < 0.01:
             centre = centre + rng.uniform(-8, 8, 3) * [1, 1, 0.2]  # a jump the envelope clips
         step = dt + (rng.uniform(-0.003, 0.003) if 200 <= k < 230 else 0.0)
@@ -118,8 +127,8 @@ def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
             acc, acc_d = np.where(lag, acc + h * acc_d, cmd), np.where(lag, acc_d + h * acc_dd, 0.0)
             x = x + h * (np.concatenate([x[3:] + 0.5 * h * acc, acc]) + aud)
         t += step
-        if 0.985 < u <= 0.99:
-            t -= 30.0  # time_boot_ms went back
+        if 0.985 < u <= 0.99 and not calm:
+            t -= 30.0  # time_boot_ms went back (the noise updates would wait for the old clock)
         # the sample, and what the guard does with it
         ref = _setpoint(rng, kind, t, centre)
         att = _attitude(acc, att, step)
@@ -128,7 +137,8 @@ def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0)):
             calls.append(None)  # the guard restarted the estimator (a pause)
             eng.restart()
         for _ in range(2 if 0.975 < u <= 0.98 else 1):  # sometimes a duplicate sample
-            xs = x + np.concatenate([rng.normal(0.0, noise[0], 3), rng.normal(0.0, noise[1], 3)]) if noise[0] else x
+            nk = noise(k) if callable(noise) else noise
+            xs = x + np.concatenate([rng.normal(0.0, nk[0], 3), rng.normal(0.0, nk[1], 3)]) if nk[0] else x
             calls.append((t, tuple(xs[:3]), tuple(xs[3:]), ref, use))
             outs.append(eng.step(t, xs[:3], xs[3:], ref, use))
         # the setpoints sent until the next sample: none, one or several, reported with
@@ -149,13 +159,8 @@ def _close(a, b, name, k):
     return err
 
 
-@pytest.mark.parametrize("name", list(CONFIGS))
-@pytest.mark.parametrize("seed", [1, 2])
-def test_batch_path_equals_step(name, seed):
-    cfg, compensation = _config(name)
-    calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)))
-    res = Engine(_config(name)[0]).run_log(CallLog.from_calls(calls))
-    fast = res.outputs()
+def _same(seq, fast):
+    """step's outputs and the batch path's: the discrete ones identical, the values close."""
     assert len(fast) == len(seq)
     assert [(o.t, o.flag, o.compensated, o.compensating, o.restarted) for o in seq] == \
            [(o.t, o.flag, o.compensated, o.compensating, o.restarted) for o in fast]
@@ -163,6 +168,15 @@ def test_batch_path_equals_step(name, seed):
         for f in ("F_hat", "u_c", "e_p", "x_tilde", "upper", "lower", "sigma"):
             _close(getattr(x, f), getattr(y, f), f, k)
         _close(x.r, y.r, "r", k)
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+@pytest.mark.parametrize("seed", [1, 2])
+def test_batch_path_equals_step(name, seed):
+    cfg, compensation = _config(name)
+    calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)))
+    res = Engine(_config(name)[0]).run_log(CallLog.from_calls(calls))
+    _same(seq, res.outputs())
     # the sequence exercised what it is meant to: the flags, engagement both ways,
     # restarts, and runs long enough for the batch path
     flags = {o.flag for o in seq}
@@ -218,3 +232,47 @@ def test_the_noise_configurations_exercise_the_estimate():
         eng = Engine(_config(name)[0])
         eng.run_log(CallLog.from_calls(calls))
         assert eng.sigma_in_force[0] > 0.5 * NOISY[name][0], name
+
+
+def _noise_steps(k, n=3000):
+    """The telemetry noise of a long flight: a third at each of three levels (a rise, a fall)."""
+    return [(0.02, 0.05), (0.05, 0.12), (0.01, 0.03)][min(2, 3 * k // n)]
+
+
+@pytest.mark.parametrize("name", ["rao-monitor-noise", "rao-ismsc-noise"])
+def test_batch_path_crosses_noise_updates(name):
+    """A minute of noisy telemetry whose noise rises and falls: ~60 updates of the noise
+    estimate, most inside the batch path's runs (the value in force held, section 14), a
+    few that change it and end a run.  The batch path still gives what step gives, and
+    puts the same noise in force at the same samples.  (The point mass: on these random
+    flights the lag-aware filter's F_hat grows without bound within a minute, noise or
+    not, beyond 1e100 with it, where no relative tolerance means anything.)"""
+    cfg, _ = _config(name)
+    calls, seq = random_flight(4, cfg, n=3000, noise=_noise_steps, calm=True)
+    live = Engine(cfg)
+    held = []
+    set_live = live.set_noise
+    live.set_noise = lambda sp, sv: (held.append((live.t, sp, sv)), set_live(sp, sv))
+    for c in calls:
+        if c is None:
+            live.restart()
+        elif c[0] == FORWARDED:
+            live.forwarded(c[1], c[2])
+        else:
+            live.step(*c)
+    eng = Engine(_config(name)[0])
+    changes, inside = [], [0]
+    set_fast, commit = eng.set_noise, eng.noise.commit
+    eng.set_noise = lambda sp, sv: (changes.append((eng.t, sp, sv)), set_fast(sp, sv))
+
+    def counted(plan, r):
+        inside[0] += sum(1 for i, _, changed in plan[2] if i < r and not changed)
+        return commit(plan, r)
+    eng.noise.commit = counted
+    res = eng.run_log(CallLog.from_calls(calls))
+    _same(seq, res.outputs())
+    assert changes == held and eng.sigma_in_force == live.sigma_in_force
+    # the window fills over the first 10 s (each update taken), then the level changes
+    # at 20 s and 40 s move it; the updates in between pass inside the runs
+    assert sum(1 for t, *_ in held if t > 12.0) >= 2
+    assert inside[0] >= 20, inside[0]

@@ -9,7 +9,7 @@ import pytest
 
 from mavguard.estimation.engine import Engine
 from mavguard.estimation.model import Reference
-from mavguard.estimation.noise import NoiseEstimate, second_differences
+from mavguard.estimation.noise import HOLD_SE, MEDIAN_SE, NoiseEstimate, second_differences
 
 from .helpers import GAINS, RIGID_BODY
 
@@ -79,6 +79,36 @@ def test_unannounced_noise_raises_no_flag_when_estimated():
     base = RIGID_BODY.engine_config(GAINS, compensation="none")
     eng, flags = _hover(replace(base, estimate_noise=True), 0.05, 0.1)
     assert flags == {0}
-    assert eng.sigma_in_force[0] == pytest.approx(0.05, rel=0.15)
+    # in force: the held value (section 14), at least the window's bound (0-15 % above the
+    # truth) and at most (1 + K c) / (1 - K c) above it, K c = 3 sqrt(2) 1.2533 / sqrt(N)
+    kc = HOLD_SE * MEDIAN_SE / math.sqrt(len(eng.noise.d_p))
+    assert 0.05 <= eng.noise.sigma_p <= eng.sigma_in_force[0] <= eng.noise.sigma_p * (1 + kc) / (1 - kc)
+    assert eng.sigma_in_force[0] == pytest.approx(0.05, rel=0.15 + 2 * kc)
     _, flags_off = _hover(replace(base, estimate_noise=False), 0.05, 0.1, seconds=20.0)
     assert flags_off != {0}
+
+
+def test_the_noise_in_force_holds_and_bounds():
+    """The rule of section 14 on ten minutes of white noise that doubles halfway: at every
+    update the value in force is at least the window's bound (the old rule's value), it
+    changes at every update only while the window fills, a few times over the steady
+    minutes, and follows the rise."""
+    rng = np.random.default_rng(0)
+    est = NoiseEstimate(50.0)
+    n = 30000
+    T = np.arange(n) * 0.02
+    scale = np.where(np.arange(n) < n // 2, 1.0, 2.0)[:, None]
+    X = np.hstack([rng.normal(0, 0.02, (n, 3)), rng.normal(0, 0.05, (n, 3))]) * scale
+    changes, updates = [], 0
+    for t, x in zip(T, X):
+        est.push(float(t), x)
+        if est.due(t):
+            updates += 1
+            if est.update(t):
+                changes.append(t)
+            assert est.held[0] >= est.sigma_p and est.held[1] >= est.sigma_v
+    filling = [t for t in changes if t < 11.0]
+    steady = [t for t in changes if 11.0 <= t < 300.0]
+    assert len(filling) >= 9 and len(steady) <= 6, (filling, steady)
+    assert updates > 590 and len(changes) < 40
+    assert est.held[0] >= 0.04 and est.held[1] >= 0.1  # the rise followed
