@@ -43,7 +43,7 @@ from sitl_mock.testing import DEFAULT_DURATION, REALTIME, SitlProcess
 
 __all__ = ["FUZZ_SYSIDS", "fuzz_datagrams", "RelayProcess", "start_relay", "udp_queues", "MissionClock",
            "FaultGcs", "mission_samples", "check_recordings", "telemetry_rate_min", "relay_main",
-           "circle_scenario", "FaultStack", "start_fault_stack"]
+           "circle_scenario", "FaultStack", "start_fault_stack", "fuzz_flight", "check_fuzz"]
 
 #: the systems the fuzz's valid frames come from (never the vehicle's 1 nor the GCS's 255)
 FUZZ_SYSIDS = frozenset((250, 251, 99))
@@ -258,8 +258,8 @@ class _Direction:
                                               "duplicated", "reordered", "silenced", "absorbed", "tx_errors")}
 
 
-def _digest(raw: bytes) -> str:
-    return hashlib.blake2b(raw, digest_size=8).hexdigest()
+def _digest(f) -> str:
+    return f"{f.msgid}:{hashlib.blake2b(f.raw, digest_size=8).hexdigest()}"
 
 
 class Relay:
@@ -279,7 +279,8 @@ class Relay:
         self.dirs = {"a2b": _Direction(), "b2a": _Direction()}
         self.held: list = []
         self._n = 0
-        self.passed: dict = {"a2b": [], "b2a": []}  # digests of the valid frames passed on / received
+        self.passed: dict = {"a2b": [], "b2a": []}  # [monotonic time, "msgid:digest"] of the valid
+        # frames passed on (a2b) / received from the guard (b2a)
         self.fuzz: Optional[dict] = None
         self.stop_reason: Optional[str] = None
 
@@ -321,7 +322,7 @@ class Relay:
         if direction == "b2a" and (self.account or self.absorb):
             frames = self._genuine(data)
             if self.account:
-                self.passed["b2a"].extend(_digest(f.raw) for f in frames)
+                self.passed["b2a"].extend([now, _digest(f)] for f in frames)
             if self.absorb and not frames:
                 d.absorbed += 1
                 return
@@ -333,7 +334,7 @@ class Relay:
             d.lost += 1
             return
         if direction == "a2b" and self.account:
-            self.passed["a2b"].extend(_digest(f.raw) for f in self._genuine(data))
+            self.passed["a2b"].extend([now, _digest(f)] for f in self._genuine(data))
         if d.reorder and rng.random() < d.reorder:
             d.reordered += 1
             self._n += 1
@@ -384,6 +385,12 @@ class Relay:
             code = 0
             try:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                # the fuzzer is the attacker, not the world the guard sits in: normal priority
+                # (a real-time relay's child would inherit SCHED_RR and starve the flight)
+                try:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+                except (AttributeError, OSError):
+                    pass
                 doc = run_fuzz(self.b, self.to, int(spec["n"]), int(spec["seed"]), spec.get("side", "gcs"),
                                spec.get("watch", ()), int(spec.get("queue_limit", 256 * 1024)),
                                float(spec.get("max_seconds", 600.0)))
@@ -618,20 +625,29 @@ class MissionClock(_Clock):
 
 class FaultGcs(ScriptedGcs):
     """``ScriptedGcs`` with the ``MissionClock``; ``hook(t)`` is called on every turn of
-    the flight loop with the flight's time (faults are triggered from it)."""
+    the flight loop with the flight's time (faults are triggered from it); a true return
+    ends the flight."""
 
     def __init__(self, url: str, **kw):
         super().__init__(url, **kw)
         self.clock = MissionClock(self.clock.speed)
 
-    def fly_with(self, trajectory: Callable, t_end: float, hook: Callable[[float], None], **kw):
+    def fly_with(self, trajectory: Callable, t_end: float, hook: Callable[[float], None],
+                 realtime: Optional[int] = REALTIME, **kw):
+        """``fly`` with the hook; at ``realtime`` priority where the system allows it, as
+        ``mavguard.testing.fly_scenario`` flies (the GCS is part of the world under test)."""
+        from . import sched
+
         def stop() -> bool:
             t = self.clock.now(time.monotonic())
-            if t is not None:
-                hook(t)
-            return False
+            return bool(hook(t)) if t is not None else False
 
-        return self.fly(trajectory, t_end, stop=stop, **kw)
+        rt = realtime is not None and sched.realtime(realtime) is None
+        try:
+            return self.fly(trajectory, t_end, stop=stop, **kw)
+        finally:
+            if rt:
+                sched.normal()
 
 
 def mission_samples(samples: list, clock: MissionClock) -> list:
@@ -669,34 +685,55 @@ def telemetry_rate_min(samples: list, w0: float, w1: float, window: float = 1.0)
 # --------------------------------------------------------------------------------------
 
 def check_recordings(mcap_path: Path, tlog_path: Path, summary: dict) -> dict:
-    """Read the guard's MCAP (the mcap library, and mavguard's reader) and tlog (pymavlink)
-    back; AssertionError if either does not read to its end or its counts differ from what
-    the guard's summary says it wrote.  Returns the figures."""
+    """Read the guard's MCAP (the mcap library, and mavguard's reader) and tlog (mavguard's
+    reader and pymavlink) back; AssertionError if one does not read to its end or its
+    counts differ from what the guard's summary says it wrote.  Returns the figures.
+
+    pymavlink's tlog reader (``mavutil.mavlogfile``) starts each record by reading
+    ``bytes_needed()`` bytes, 12 after a MAVLink 2 frame: a MAVLink 1 frame shorter than
+    that (payload under 4 bytes: a MAVLink 1 PARAM_REQUEST_LIST, or the fuzz's
+    valid-by-chance frames of unknown ids) takes the first byte of the next record's
+    timestamp with it and pymavlink loses its place for a record or more.  The guard
+    writes those frames as they were flown, so pymavlink reads here a copy without them
+    (``short_v1_frames`` counts them): every other record must read, no BAD_DATA."""
     from mcap.reader import make_reader
     from pymavlink import mavutil
 
     from mavguard.recording import iter_mcap_records
+    from mavguard.recording.tlog import iter_tlog
 
-    conn = mavutil.mavlink_connection(str(tlog_path), dialect="ardupilotmega")
+    recs = list(iter_tlog(tlog_path))
+    rec = summary["recording"]
+    assert len(recs) == rec["tlog"]["records"], (len(recs), rec["tlog"])
+    short = [k for k, (_, fr) in enumerate(recs) if fr[0] == 0xFE and len(fr) < 12]
+    path = Path(tlog_path)
+    if short:
+        skip = set(short)
+        path = path.with_suffix(".without-short-v1.tlog")
+        with open(path, "wb") as f:
+            for k, (t, fr) in enumerate(recs):
+                if k not in skip:
+                    f.write(struct.pack(">Q", t) + bytes(fr))
+    conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     n = 0
     try:
         while True:
             m = conn.recv_match()
             if m is None:
                 break
-            assert m.get_type() != "BAD_DATA", f"pymavlink could not read tlog record {n} of {tlog_path}"
+            assert m.get_type() != "BAD_DATA", f"pymavlink could not read record {n} of {path}"
             n += 1
     finally:
         conn.close()
-    rec = summary["recording"]
-    assert n == rec["tlog"]["records"], (n, rec["tlog"])
+    assert n == len(recs) - len(short), (n, len(recs), len(short))
     with open(mcap_path, "rb") as f:
         reader = make_reader(f)
         total = sum(1 for _ in reader.iter_messages())
         stats = reader.get_summary().statistics
     assert total == stats.message_count == rec["mcap"]["messages"], (total, stats.message_count, rec["mcap"])
     json_records = sum(1 for _ in iter_mcap_records(mcap_path))
-    return {"tlog_records": n, "mcap_messages": total, "mcap_json_records": json_records}
+    return {"tlog_records": len(recs), "mcap_messages": total, "mcap_json_records": json_records,
+            "short_v1_frames": len(short)}
 
 
 # --------------------------------------------------------------------------------------
@@ -729,8 +766,9 @@ class FaultStack:
     stops them all and returns their stopped lines."""
 
     def __init__(self, work: Path, speed: float, mode: str, config: Optional[Path], scenario: Path,
-                 lead_in, realtime: Optional[int]):
+                 lead_in, realtime: Optional[int], record: bool = True):
         self.work, self.speed, self.mode, self.config = work, speed, mode, config
+        self.record = record
         self.scenario, self.lead_in, self.realtime = scenario, lead_in, realtime
         self.t0 = lead_in.t0
         self.guard = None
@@ -752,6 +790,8 @@ class FaultStack:
 
         k = len(self.guards)
         mcap, tlog = self.work / f"guard{k}.mcap", self.work / f"guard{k}.tlog"
+        if not self.record:
+            mcap = tlog = None
         g = start_guard(f"udpin:127.0.0.1:{vehicle_port}", gcs=f"udpin:127.0.0.1:{gcs_port}", mode=self.mode,
                         config=self.config, record=mcap, tlog=tlog, realtime=self.realtime,
                         status_interval=1.0, extra_args=extra_args)
@@ -777,9 +817,11 @@ class FaultStack:
     def start_vehicle(self, initial_position) -> None:
         from sitl_mock.testing import start_vehicle
 
+        # "--initial-position=N,E,D" in one word: sitl_mock.testing passes it as two, which
+        # argparse takes for an option when N is negative
+        pos = ",".join(repr(float(c)) for c in initial_position)
         v = start_vehicle("px4", speed=self.speed, link=f"udpout:127.0.0.1:{self.relay.port}",
-                          scenario=str(self.scenario), airborne=True,
-                          initial_position=tuple(float(c) for c in initial_position),
+                          scenario=str(self.scenario), airborne=True, extra_args=[f"--initial-position={pos}"],
                           setpoint_log=self.work / f"setpoints{len(self.vehicles)}.jsonl", realtime=self.realtime)
         self.vehicle = v
         self.vehicles.append(v)
@@ -821,7 +863,7 @@ class FaultStack:
 
 def start_fault_stack(work: Path, *, speed: float = 1.0, mode: str = "compensate", duration: float = 30.0,
                       gcs_relay: bool = False, account: bool = False, absorb: bool = False,
-                      config_sections: Optional[dict] = None, seed: int = 0,
+                      config_sections: Optional[dict] = None, seed: int = 0, record: bool = True,
                       realtime: Optional[int] = REALTIME) -> FaultStack:
     """GCS -> [GCS relay] -> guard -> relay -> mock PX4 vehicle (the paper's rigid body on
     the paper's circle, no attack, no AUD), all on 127.0.0.1 ephemeral ports."""
@@ -833,7 +875,7 @@ def start_fault_stack(work: Path, *, speed: float = 1.0, mode: str = "compensate
     scenario = circle_scenario(work, duration + 5.0)
     lead = LeadIn(load_scenario(str(scenario)).trajectory, default_t0(speed))
     config = guard_config_for(str(scenario), work, **(config_sections or {}))
-    st = FaultStack(work, speed, mode, config, scenario, lead, realtime)
+    st = FaultStack(work, speed, mode, config, scenario, lead, realtime, record)
     try:
         g = st.start_guard()
         st.relay = start_relay(g.vehicle_port, seed=seed, account=account, absorb=absorb,
@@ -846,6 +888,153 @@ def start_fault_stack(work: Path, *, speed: float = 1.0, mode: str = "compensate
         st.stop()
         raise
     return st
+
+
+# --------------------------------------------------------------------------------------
+# fuzz during a flight
+# --------------------------------------------------------------------------------------
+
+def _quiet(relay: RelayProcess, key: str, quiet: float = 0.3, timeout: float = 5.0) -> None:
+    """Wait (bounded) until the relay's ``key`` direction has received nothing for ``quiet`` s."""
+    deadline = time.monotonic() + timeout
+    last, since = None, time.monotonic()
+    while time.monotonic() < deadline:
+        n = relay.control()[key]["rx"]
+        if n != last:
+            last, since = n, time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            return
+        time.sleep(0.05)
+
+
+def _missing(sent: list, got: list, after: float = -math.inf) -> list:
+    """The frames of ``sent`` ([t, "msgid:digest"]) from ``after`` on that are not in ``got``."""
+    from collections import Counter
+
+    have = Counter(d for _, d in got)
+    out = []
+    for t, d in sent:
+        if t < after:
+            continue
+        if have[d] > 0:
+            have[d] -= 1
+        else:
+            out.append([round(t - after, 3), d])
+    return out
+
+
+def fuzz_flight(work: Path, n: int, seed: int = 1, *, mode: str = "compensate", record: bool = True,
+                queue_limit: int = 256 * 1024, max_seconds: float = 600.0, speed: float = 1.0,
+                log: Callable[[str], None] = lambda s: None) -> dict:
+    """The paper's circle through GCS -> relay -> guard -> relay -> vehicle while each
+    relay sends ``n`` fuzz datagrams (``fuzz_datagrams``, seeds ``seed`` and ``seed`` + 1)
+    into the guard from the guard's trusted peer on its side.  Returns the figures: the
+    fuzz rates, the GCS's lowest telemetry rate during the fuzz (1 s windows), the trusted
+    frames each way and how many of them did not arrive, the guard's health and the
+    kernel's drops on every socket of the path."""
+    work = Path(work)
+    st = start_fault_stack(work, speed=speed, mode=mode, duration=max_seconds + 60.0, gcs_relay=True,
+                           account=True, absorb=True, seed=seed, record=record)
+    out: dict = {"n_per_side": n, "seed": seed, "mode": mode, "record": record}
+    g = st.guard
+    ports = [g.port, g.vehicle_port, st.relay.port, st.relay.b_port, st.gcs_relay.port, st.gcs_relay.b_port]
+    state = {"started": None, "done": None, "next_poll": 0.0, "results": {}}
+    relays = {"gcs": st.gcs_relay, "vehicle": st.relay}
+
+    def hook(t: float) -> bool:
+        now = time.monotonic()
+        if state["started"] is None and t >= st.t0 + 1.0:
+            for k, (side, r) in enumerate(relays.items()):
+                r.control({"fuzz": {"n": n, "seed": seed + k, "side": side, "watch": ports,
+                                    "queue_limit": queue_limit, "max_seconds": max_seconds,
+                                    "out": str(work / f"fuzz-{side}.json")}})
+            state["started"] = now
+            state["t_started"] = t
+            log(f"fuzz started at flight time {t:.2f} s: {n} datagrams into each side")
+        elif state["started"] is not None and state["done"] is None and now >= state["next_poll"]:
+            state["next_poll"] = now + 0.5
+            for side, r in relays.items():
+                f = r.control().get("fuzz", {})
+                if f.get("state") == "done":
+                    state["results"][side] = f
+            if len(state["results"]) == 2:
+                state["done"] = now
+                state["t_done"] = t
+                log(f"fuzz done after {now - state['started']:.1f} s wall")
+        return state["done"] is not None and now - state["done"] >= 2.0
+
+    gcs = FaultGcs(st.gcs_url, speed_hint=speed)
+    try:
+        try:
+            flight = gcs.fly_with(st.lead_in.at, st.t0 + max_seconds + 30.0, hook,
+                                  timeout=max_seconds + 120.0)
+        finally:
+            gcs.close()
+        queues_end = udp_queues(ports)
+        guard_alive = st.guard.alive()
+        # the tail: nothing more from the vehicle, then let what is on its way arrive
+        _quiet(st.relay, "b2a")
+        st.vehicle_finals.append(st.vehicle.stop())
+        st.vehicle = None
+        _quiet(st.gcs_relay, "b2a")
+        queues_end = udp_queues(ports) or queues_end
+    finally:
+        final = st.stop()
+    summary = final["guards"][0] if final["guards"] else None
+    dumps = {side: json.loads((work / f"relay-{side}.json").read_text()) for side in ("gcs", "vehicle")}
+    gcs_sent, veh_got = dumps["gcs"]["a2b"], dumps["vehicle"]["b2a"]
+    veh_sent, gcs_got = dumps["vehicle"]["a2b"], dumps["gcs"]["b2a"]
+    # the vehicle talks before the GCS does: until the guard has a GCS it has nowhere to send
+    gcs_known = gcs_sent[0][0] + 0.1 if gcs_sent else math.inf
+    miss_up, miss_down = _missing(gcs_sent, veh_got), _missing(veh_sent, gcs_got, gcs_known)
+    samples = flight.samples
+    w0, w1 = state["started"], state["done"]
+    fz = {side: r.get("result", {}) for side, r in state["results"].items()}
+    g = st.guards[0][0]
+    out.update({
+        "fuzz": fz,
+        "fuzz_wall_s": None if w1 is None else round(w1 - w0, 2),
+        "telemetry_hz_min": None if w1 is None else telemetry_rate_min(samples, w0, w1),
+        "telemetry_samples_during": None if w1 is None else sum(1 for s in samples if w0 <= s[3] <= w1),
+        "trusted_frames": {"gcs_to_vehicle": len(gcs_sent),
+                           "vehicle_to_gcs": sum(1 for t, _ in veh_sent if t >= gcs_known)},
+        "trusted_frames_during_fuzz": {"gcs_to_vehicle": sum(1 for t, _ in gcs_sent if w0 <= t <= (w1 or w0)),
+                                       "vehicle_to_gcs": sum(1 for t, _ in veh_sent if w0 <= t <= (w1 or w0))},
+        "missing": {"gcs_to_vehicle": len(miss_up), "vehicle_to_gcs": len(miss_down)},
+        "missing_frames": {"gcs_to_vehicle": miss_up[:20], "vehicle_to_gcs": miss_down[:20]},
+        "guard_alive_at_end": guard_alive,
+        "guard_returncode": g.proc.returncode,
+        "guard_traceback": "Traceback" in g.stderr_text(),
+        "stage_errors": None if summary is None else summary["guard"]["stage_errors"],
+        "flags": None if summary is None else summary["flags"],
+        "kernel_drops": {p: q[1] for p, q in queues_end.items()},
+        "guard_frames": None if summary is None else {k: v for k, v in summary["frames"].items()
+                                                      if not isinstance(v, dict)},
+        "link_dropped": None if summary is None else summary.get("link", {}).get("dropped"),
+        "relays": {k: final.get(k, {}).get("counters") if final.get(k) else None for k in ("relay", "gcs_relay")},
+    })
+    if record and summary is not None:
+        out["recordings"] = check_recordings(st.guards[0][1], st.guards[0][2], summary)
+    out["_stack"] = st
+    out["_samples"] = samples
+    return out
+
+
+def check_fuzz(res: dict) -> None:
+    """The fuzz's acceptance (tests/proxy/test_fuzz_flight.py and bench/fuzz.py): every
+    datagram sent, no crash, the GCS's telemetry >= 45 Hz in every second of the fuzz,
+    every valid frame of the trusted peers forwarded, no kernel drop, no flag."""
+    n = res["n_per_side"]
+    for side in ("gcs", "vehicle"):
+        f = res["fuzz"].get(side, {})
+        assert f.get("sent") == n and f.get("errors") == 0, (side, f)
+    assert res["guard_alive_at_end"] and res["guard_returncode"] == 0 and not res["guard_traceback"]
+    assert res["stage_errors"] == 0
+    assert res["telemetry_hz_min"] is not None and res["telemetry_hz_min"] >= 45.0, res["telemetry_hz_min"]
+    assert res["missing"] == {"gcs_to_vehicle": 0, "vehicle_to_gcs": 0}, res["missing_frames"]
+    assert min(res["trusted_frames_during_fuzz"].values()) > 100, res["trusted_frames_during_fuzz"]
+    assert not any(res["kernel_drops"].values()), res["kernel_drops"]
+    assert [f for f in res["flags"] if f["flag"] != 0] == [], res["flags"]
 
 
 if __name__ == "__main__":

@@ -37,7 +37,7 @@ pytestmark = pytest.mark.slow
 SPEED = 1.0
 T_END = 22.0  # flight time [s]: the circle from t0 = 3 s
 FAULT_AT = 7.0
-EXCLUDE_AFTER = 3.0  # s after a fault that stopped the setpoints: the vehicle back on the circle
+EXCLUDE_AFTER = 5.0  # s after the setpoints came back: PX4 left OFFBOARD after 1 s without them (COM_OF_LOSS_T) and returns to the circle
 TOLERANCE = 0.02  # m
 
 
@@ -110,6 +110,17 @@ def upsilon(res, start=None, end=None, exclude=()) -> float:
     return float(np.mean(err))
 
 
+def error_profile(res, a, b, step=1.0) -> str:
+    """Mean |p - p_d| per ``step`` s from a to b (where a fault's effect shows)."""
+    lead, out = res["lead"], []
+    k = a
+    while k < b:
+        e = [math.dist(p, lead.at(t)[0]) for t, p, *_ in res["samples"] if k <= t < k + step]
+        out.append(f"{k:g}:{np.mean(e):.3f}" if e else f"{k:g}:-")
+        k += step
+    return " ".join(out)
+
+
 def assert_guard_healthy(res):
     for s in res["final"]["guards"]:
         assert s is not None, "a guard gave no stopped line (crashed?)"
@@ -138,6 +149,7 @@ def _report(name, res, base, exclude=()):
     print(f"\n{name}: flags {[(f['t'], f['flag']) for f in res['flags']]}; Upsilon_p {u:.4f} m "
           f"(baseline {base['upsilon']:.4f})" + (f", outside {exclude}: {ue:.4f} m (baseline {ub:.4f})" if exclude else "")
           + f"; telemetry {v.get('telemetry_rate_hz')} Hz; recordings {res['recordings']}; fault {res['fault']}")
+    print("  error by second: " + error_profile(res, res["t0"], res["t_end"]))
     return ue, ub
 
 
@@ -177,11 +189,12 @@ def test_vehicle_reboot_mid_flight(baseline, tmp_path):
 
 
 def test_gcs_restart_from_a_new_port(baseline, tmp_path):
-    """The GCS's process ends (its socket closes) and a new one starts on a new port;
-    ``gcs_address = "127.0.0.1"``: any port of this host is the GCS (docs/security.md)."""
+    """The GCS's process ends (its socket closes) and a new one starts on a new port.
+    ``gcs_address = "127.0.0.1"``: a port of this host may take over, ``retrust_after``
+    0.5 s after the old one went silent (the default 10 s is a 10 s outage: docs/security.md)."""
     # the flight in two GCS lives: fly until the fault, then a new GCS flies to the end
     st = start_fault_stack(tmp_path, speed=SPEED, duration=T_END + 5,
-                           config_sections={"link": {"gcs_address": "127.0.0.1"}})
+                           config_sections={"link": {"gcs_address": "127.0.0.1", "retrust_after": 0.5}})
     try:
         g1 = FaultGcs(st.gcs_url, speed_hint=SPEED)
         t_fault = {}
@@ -200,12 +213,16 @@ def test_gcs_restart_from_a_new_port(baseline, tmp_path):
            "samples": log1.samples + log2.samples}
     res["false_flags"] = [f for f in res["flags"] if f["flag"] != 0]
     res["recordings"] = [check_recordings(m, t, s) for (g, m, t), s in zip(st.guards, final["guards"])]
+    t_back = log2.samples[0][0]
     res["fault"] = {"t_fault": t_fault["t"], "old_port": old_port, "new_port": new_port,
-                    "first_sample_new_gcs": log2.samples[0][0] if log2.samples else None}
-    ue, ub = _report("GCS restart", res, baseline)
+                    "new_gcs_served_after_s": round(t_back - t_fault["t"], 3)}
+    exclude = [(t_fault["t"], t_back + EXCLUDE_AFTER)]
+    ue, ub = _report("GCS restart", res, baseline, exclude)
     link = final["guards"][0].get("link", {})
     print(f"guard link: {link.get('gcs')}")
     assert_guard_healthy(res)
+    assert link["gcs"]["trusted"] == f"127.0.0.1:{new_port}"
+    assert t_back - t_fault["t"] <= 0.5 + 1.5  # retrust_after, then the new GCS's next HEARTBEAT (1 Hz)
     assert abs(ue - ub) <= TOLERANCE
 
 
