@@ -81,15 +81,23 @@ def resolve(cfg: GuardConfig, autopilot: Optional[str], mav_autopilot: Optional[
     sources are "vehicle:NAME,NAME..." (the parameters a value is derived from),
     "vehicle:HEARTBEAT" (the structure), "config" or "default"."""
     values, sources = {}, {}
-    if cfg.is_explicit("vehicle", "structure") or cfg.vehicle.structure != "auto":
+    derived = vp.model_values(autopilot, reported) if autopilot in vp.TABLES else {}
+    names = vp.sources(autopilot) if autopilot in vp.TABLES else {}
+    if cfg.vehicle.structure != "auto":  # (a file that says "auto" asks the vehicle too)
         sources["structure"] = _static_source(cfg, "structure")
     elif mav_autopilot is None:
         sources["structure"] = "default"
     else:
-        values["structure"] = cfg.resolved_structure(mav_autopilot)
-        sources["structure"] = "vehicle:HEARTBEAT"
-    derived = vp.model_values(autopilot, reported) if autopilot in vp.TABLES else {}
-    names = vp.sources(autopilot) if autopilot in vp.TABLES else {}
+        s = cfg.resolved_structure(mav_autopilot)
+        # the autopilot's structure beyond Eq. 5 once the vehicle reports its velocity
+        # loop (its I gains: every PX4 and ArduCopter has them); a vehicle that reports
+        # only Eq. 5's gains, whatever its HEARTBEAT, is modelled by Eq. 5
+        if s != "paper" and "ki" not in derived and not cfg.is_explicit("vehicle", "ki"):
+            values["structure"] = "paper"
+            sources["structure"] = "vehicle:HEARTBEAT (no velocity-loop parameters reported)"
+        else:
+            values["structure"] = s
+            sources["structure"] = "vehicle:HEARTBEAT" + (",".join([""] + list(names.get("ki", ()))) if "ki" in derived else "")
     for k in MODEL_DOC_KEYS:
         if cfg.is_explicit("vehicle", k):
             sources[k] = "config"

@@ -185,7 +185,9 @@ def test_requests_go_out_by_name_with_retries_then_a_timeout_warns_once():
     doc = h.guard.summary(h.guard.vehicles[1])
     assert doc["params"]["state"] == "timeout" and len(doc["params"]["unanswered"]) == 15
     assert doc["model"]["kp"] == {"value": [6.0, 6.0, 6.0], "source": "default"}  # incomplete: the default
-    assert doc["model"]["structure"] == {"value": "px4", "source": "vehicle:HEARTBEAT"}
+    # a PX4 HEARTBEAT, but no velocity-loop parameter reported: Eq. 5
+    assert doc["model"]["structure"] == {"value": "paper",
+                                         "source": "vehicle:HEARTBEAT (no velocity-loop parameters reported)"}
     for _ in range(4):
         h.clock.t += 1.0
         h.guard.tick(h.clock.t)
@@ -196,12 +198,12 @@ def test_param_values_rebuild_the_estimator_and_unsolicited_ones_are_followed():
     h = real_stack()
     h.from_vehicle(heartbeat())
     requests(h)
-    built = len(h.made)  # the structure from the HEARTBEAT: px4
-    assert h.made[-1]["structure"] == "px4"
+    built = len(h.made)  # a PX4 HEARTBEAT, its velocity loop not reported yet: Eq. 5, no rebuild
+    assert not h.made or h.made[-1]["structure"] == "paper"
     # the whole answer in one batch of events: one rebuild
     h.guard.process([VehicleDatagram(h.clock(), 0, None, tuple(
         Telemetry(22, 1, 1, ParamValue(wire(x), 17, i, n, REAL32)) for i, (n, x) in enumerate(PX4_STOCK.items())))])
-    assert len(h.made) == built + 1
+    assert len(h.made) == built + 1 and h.made[-1]["structure"] == "px4"  # the velocity loop reported
     est = h.estimators.get(1)
     assert list(est.engine.cfg.model.kp) == pytest.approx([1.71, 1.71, 4.0]) and list(est.engine.cfg.model.kv) == [1.8, 1.8, 4.0]
     assert est.engine.cfg.envelope.max_tilt == pytest.approx(math.radians(45.0))
@@ -284,8 +286,8 @@ def test_a_rebuild_is_deferred_while_compensating_and_applied_when_idle():
     est = Estimators(make_engine, "compensate", model_engine, base_model=model_values_of(cfg))
     h = Harness([DetectStage(est), ParamsStage(cfg, est), Events()], mode="compensate")
     h.ev = h.guard.stages[-1]
-    h.from_vehicle(heartbeat())  # PX4: structure px4, a rebuild while idle
-    assert made[-1][0] == [6.0, 6.0, 6.0] and len(made) == 2
+    h.from_vehicle(heartbeat())  # PX4, its velocity loop not reported yet: Eq. 5, the base model
+    assert len(made) == 1
 
     def fly(t0, t1):
         t = t0
@@ -330,7 +332,7 @@ def test_replay_runs_the_stage_on_recorded_param_values_and_sends_nothing():
 
 def test_the_configs_model_for_the_ready_line():
     doc = config_model(GuardConfig.load("configs/guard.toml"))
-    assert doc["structure"] == {"value": "paper", "source": "config"}
+    assert doc["structure"] == {"value": "auto", "source": "config"}
     assert doc["kp"] == {"value": [6.0, 6.0, 6.0], "source": "default"}  # left to the vehicle
     assert doc["lag_wn"]["source"] == "config" and doc["params"] is True
     json.dumps(doc, allow_nan=False)
@@ -369,7 +371,9 @@ def test_the_guard_reads_the_px4_mocks_parameters_and_follows_a_gcs_param_set(ma
     ev = model_event(lambda e: e["model"]["kp"]["source"] == KP_SOURCE)
     kv = ev["model"]["kv"]["value"]
     assert ev["model"]["kp"]["value"][:2] == pytest.approx([1.2 * kv[0]] * 2)
-    assert ev["model"]["structure"] == {"value": "paper", "source": "config"}  # the shipped guard.toml
+    # the shipped guard.toml says "auto": the paper's vehicle reports Eq. 5's gains only
+    assert ev["model"]["structure"] == {"value": "paper",
+                                        "source": "vehicle:HEARTBEAT (no velocity-loop parameters reported)"}
     # a GCS through the guard: PARAM_SET; the vehicle's PARAM_VALUE reaches the GCS and the guard follows it
     gcs = mavutil.mavlink_connection("udpout:" + st.guard.gcs_url.split(":", 1)[1], source_system=255,
                                      source_component=190, dialect="ardupilotmega")
