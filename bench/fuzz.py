@@ -32,6 +32,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--mode", choices=("monitor", "compensate"), default="compensate")
     p.add_argument("--no-record", action="store_true", help="the guard writes no MCAP / tlog")
+    p.add_argument("--readback", action="store_true",
+                   help="read the recordings back after the run (mcap, mavguard's and pymavlink's readers: "
+                        "~1.5 min per 10^5 datagrams a side)")
     p.add_argument("--max-seconds", type=float, default=1800.0, help="bound of the fuzz run [wall s]")
     p.add_argument("--json", metavar="OUT", help="write the figures there")
     p.add_argument("--keep", metavar="DIR", help="keep the run's files (recordings, logs) in DIR")
@@ -40,7 +43,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="mavguard-fuzz-") as tmp:
         work = Path(a.keep) if a.keep else Path(tmp)
         res = fuzz_flight(work, a.n, a.seed, mode=a.mode, record=not a.no_record,
-                          max_seconds=a.max_seconds, log=lambda s: print(s, flush=True))
+                          max_seconds=a.max_seconds, readback=a.readback, log=lambda s: print(s, flush=True))
     res = {k: v for k, v in res.items() if not k.startswith("_")}
     wall = time.monotonic() - t0
     fz = res["fuzz"]
@@ -56,7 +59,8 @@ def main(argv=None) -> int:
     print(f"  guard: alive {res['guard_alive_at_end']}, exit {res['guard_returncode']}, traceback "
           f"{res['guard_traceback']}, stage errors {res['stage_errors']}, flags {res['flags']}")
     print(f"  guard frames: {res['guard_frames']}; link drops {res['link_dropped']}")
-    print(f"  kernel drops per socket: {res['kernel_drops']}; recordings {res.get('recordings')}")
+    print(f"  kernel drops per socket: {res['kernel_drops']}; recordings {res.get('recording_sizes')} "
+          f"read back {res.get('recordings', 'not asked (--readback)')}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1, default=str))
     try:

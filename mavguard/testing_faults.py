@@ -392,7 +392,7 @@ class Relay:
                 except (AttributeError, OSError):
                     pass
                 doc = run_fuzz(self.b, self.to, int(spec["n"]), int(spec["seed"]), spec.get("side", "gcs"),
-                               spec.get("watch", ()), int(spec.get("queue_limit", 256 * 1024)),
+                               spec.get("watch", ()), int(spec.get("queue_limit", 64 * 1024)),
                                float(spec.get("max_seconds", 600.0)))
                 Path(out + ".tmp").write_text(json.dumps(doc))
                 os.replace(out + ".tmp", out)
@@ -475,8 +475,11 @@ class Relay:
 def run_fuzz(sock, to: tuple, n: int, seed: int, side: str, watch: Sequence[int], queue_limit: int,
              max_seconds: float) -> dict:
     """Send ``n`` fuzz datagrams on ``sock`` to ``to``, pacing on the receive queues of
-    ``watch`` (ports): while one holds more than ``queue_limit`` bytes, wait (so that
-    the kernel never drops a datagram and every drop would be the guard's doing)."""
+    ``watch`` (ports): while one holds more than ``queue_limit`` bytes, wait.  So the
+    kernel never drops a datagram (every loss would be the guard's doing), and the
+    telemetry never queues behind more than ``queue_limit`` of fuzz: 256 KB is ~500
+    fuzz datagrams, ~0.13 s of the guard's work, which alone bunches the GCS's samples
+    below 45 in a second; 64 KB (the default) is ~30 ms."""
     counts: dict = {}
     sent = waits = errors = 0
     max_q = 0
@@ -485,7 +488,7 @@ def run_fuzz(sock, to: tuple, n: int, seed: int, side: str, watch: Sequence[int]
     watch = list(watch)
     sendto = sock.sendto
     for i, data in enumerate(fuzz_datagrams(n, seed, side, counts)):
-        if watch and i % 64 == 0:
+        if watch and i % 16 == 0:
             while True:
                 q = udp_queues(watch)
                 worst = max((v[0] for v in q.values()), default=0)
@@ -702,18 +705,20 @@ def check_recordings(mcap_path: Path, tlog_path: Path, summary: dict) -> dict:
     from mavguard.recording import iter_mcap_records
     from mavguard.recording.tlog import iter_tlog
 
-    recs = list(iter_tlog(tlog_path))
     rec = summary["recording"]
-    assert len(recs) == rec["tlog"]["records"], (len(recs), rec["tlog"])
-    short = [k for k, (_, fr) in enumerate(recs) if fr[0] == 0xFE and len(fr) < 12]
+    records = short = 0
+    for _, fr in iter_tlog(tlog_path):  # streamed: a 10^6-datagram fuzz records ~10^7 frames
+        records += 1
+        short += fr[0] == 0xFE and len(fr) < 12
+    assert records == rec["tlog"]["records"], (records, rec["tlog"])
     path = Path(tlog_path)
     if short:
-        skip = set(short)
         path = path.with_suffix(".without-short-v1.tlog")
+        pack = struct.Struct(">Q").pack
         with open(path, "wb") as f:
-            for k, (t, fr) in enumerate(recs):
-                if k not in skip:
-                    f.write(struct.pack(">Q", t) + bytes(fr))
+            for t, fr in iter_tlog(tlog_path):
+                if not (fr[0] == 0xFE and len(fr) < 12):
+                    f.write(pack(t) + bytes(fr))
     conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     n = 0
     try:
@@ -725,15 +730,15 @@ def check_recordings(mcap_path: Path, tlog_path: Path, summary: dict) -> dict:
             n += 1
     finally:
         conn.close()
-    assert n == len(recs) - len(short), (n, len(recs), len(short))
+    assert n == records - short, (n, records, short)
     with open(mcap_path, "rb") as f:
         reader = make_reader(f)
         total = sum(1 for _ in reader.iter_messages())
         stats = reader.get_summary().statistics
     assert total == stats.message_count == rec["mcap"]["messages"], (total, stats.message_count, rec["mcap"])
     json_records = sum(1 for _ in iter_mcap_records(mcap_path))
-    return {"tlog_records": len(recs), "mcap_messages": total, "mcap_json_records": json_records,
-            "short_v1_frames": len(short)}
+    return {"tlog_records": records, "mcap_messages": total, "mcap_json_records": json_records,
+            "short_v1_frames": short}
 
 
 # --------------------------------------------------------------------------------------
@@ -923,8 +928,18 @@ def _missing(sent: list, got: list, after: float = -math.inf) -> list:
     return out
 
 
+def _delay_spread(samples: list, w0, w1, speed: float) -> Optional[float]:
+    """max - min of (receive wall - vehicle time / speed) over the samples received during
+    the fuzz: how much later than the earliest one the latest sample arrived [s]."""
+    if w1 is None:
+        return None
+    d = [s[3] - s[0] / speed for s in samples if w0 <= s[3] <= w1]
+    return round(max(d) - min(d), 4) if d else None
+
+
 def fuzz_flight(work: Path, n: int, seed: int = 1, *, mode: str = "compensate", record: bool = True,
-                queue_limit: int = 256 * 1024, max_seconds: float = 600.0, speed: float = 1.0,
+                readback: bool = True,
+                queue_limit: int = 64 * 1024, max_seconds: float = 600.0, speed: float = 1.0,
                 log: Callable[[str], None] = lambda s: None) -> dict:
     """The paper's circle through GCS -> relay -> guard -> relay -> vehicle while each
     relay sends ``n`` fuzz datagrams (``fuzz_datagrams``, seeds ``seed`` and ``seed`` + 1)
@@ -1006,6 +1021,9 @@ def fuzz_flight(work: Path, n: int, seed: int = 1, *, mode: str = "compensate", 
         "guard_returncode": g.proc.returncode,
         "guard_traceback": "Traceback" in g.stderr_text(),
         "stage_errors": None if summary is None else summary["guard"]["stage_errors"],
+        "guard_health": None if summary is None else {k: v for k, v in summary["guard"].items()
+                                                      if not isinstance(v, (dict, list))},
+        "telemetry_delay_spread_s": _delay_spread(samples, w0, w1, speed),
         "flags": None if summary is None else summary["flags"],
         "kernel_drops": {p: q[1] for p, q in queues_end.items()},
         "guard_frames": None if summary is None else {k: v for k, v in summary["frames"].items()
@@ -1014,7 +1032,12 @@ def fuzz_flight(work: Path, n: int, seed: int = 1, *, mode: str = "compensate", 
         "relays": {k: final.get(k, {}).get("counters") if final.get(k) else None for k in ("relay", "gcs_relay")},
     })
     if record and summary is not None:
-        out["recordings"] = check_recordings(st.guards[0][1], st.guards[0][2], summary)
+        mcap, tlog = st.guards[0][1], st.guards[0][2]
+        out["recording_sizes"] = {"mcap_bytes": mcap.stat().st_size, "tlog_bytes": tlog.stat().st_size,
+                                  "mcap_messages": summary["recording"]["mcap"]["messages"],
+                                  "tlog_records": summary["recording"]["tlog"]["records"]}
+        if readback:
+            out["recordings"] = check_recordings(mcap, tlog, summary)
     out["_stack"] = st
     out["_samples"] = samples
     return out
