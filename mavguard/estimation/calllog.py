@@ -47,10 +47,6 @@ _NAN6 = (np.nan,) * 6  # the attitude row of a sample without one
 _NAN3 = (np.nan,) * 3  # a reference row without the field
 
 
-def _row(x) -> np.ndarray:
-    return np.full(3, np.nan) if x is None else np.asarray(x, dtype=float)
-
-
 @dataclass
 class CallLog:
     ref_p: np.ndarray  # (r, 3)
