@@ -65,6 +65,7 @@ from .system import OUT, StackedSystem
 from .uio import UIO
 from .noise import NoiseEstimate
 from .velloop import VelocityLoop
+from .apshaping import GuidedShaper
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -143,6 +144,10 @@ class Engine:
         # The guard evaluates Eq. 5 on noisy telemetry; the vehicle on its own state:
         # the expectation is off by up to kp n_p + kv n_v.
         m_bar = config.accel_allowance + m.kp * n_bar[:3] + m.kv * n_bar[3:]
+        # with PX4's velocity loop, its D term on the noisy velocity too (section 15)
+        loop = VelocityLoop.of(m, m.kd_lp)
+        self._kd_noise = np.zeros(3) if loop is None else loop.noise_gain(1.0 / config.rate)
+        m_bar = m_bar + self._kd_noise * n_bar[3:]
         self.interval = IntervalObserver(g["interval"]["Psi"], m.D, m.dd_lower, m.dd_upper,
                                          noise_bound=n_bar, accel_bound=m_bar)
         self.n_bar = n_bar
@@ -155,7 +160,13 @@ class Engine:
         self.terms = ControlTerms(m.kp, m.kv)
         # the autopilot's velocity loop beyond Eq. 5 (PX4: I, D and the velocity limits;
         # velloop.py, section 15), or None: Eq. 5 alone
-        self.loop = VelocityLoop.of(m, m.kd_lp)
+        self.loop = loop
+        # ArduCopter GUIDED's kinematic target (apshaping.py, section 16), or None: the
+        # commands are evaluated on the setpoints themselves.  One for the setpoint in force
+        # at the vehicle, one for the GCS's own (u_0).
+        self.shaper = GuidedShaper.of(m)
+        self._shaper_gcs = GuidedShaper.of(m) if self.shaper is not None else None
+        self._ft_prev = None  # the shaped target's terms at the last sample
         self.comp = Compensator(config.compensation, config.rho, config.phi, config.u_max)
         self._engages = config.compensation != "none"
         self._engage_at = tuple(config.engage_threshold.tolist())
@@ -228,8 +239,13 @@ class Engine:
 
     def _command(self, x, terms, c) -> np.ndarray:
         """The command of the setpoint ``terms`` at state ``x``: Eq. 5, plus the velocity
-        loop's terms (15.1) where the vehicle has one (``c``: its state at the sample)."""
+        loop's terms (15.1) where the vehicle has one (``c``: its state at the sample); on
+        ArduCopter's shaped target (``terms``), plus its sqrt controller's nonlinear part (16.3)."""
         u = control(x, terms)
+        if self.shaper is not None:
+            corr = self.shaper.correction(x, terms)
+            if corr is not None:
+                u = u + corr
         if c is None:
             return u
         lim = self.loop.limit(x, terms)
@@ -306,17 +322,28 @@ class Engine:
             self.restart()
             restarted = True
         rt = self.terms.of(ref)
-        loop = self.loop
+        loop, sh = self.loop, self.shaper
+        has_p = rt[5]
         if self.t is None:
             fwd = self._in_force(t)
             ft = rt if fwd is None else self.terms.of(fwd)
             c = None if loop is None else loop.start(x, ft)
+            if sh is not None:
+                # the target starts at the vehicle's state (init_xy/z_controller, 16.2)
+                sh.start(x, ref if fwd is None else fwd)
+                self._shaper_gcs.start(x, ref)
+                ft, rt = self.terms.of(sh.reference()), self.terms.of(self._shaper_gcs.reference())
         else:
             dt = t - self.t
             fwd = self._in_force(self.t + 0.5 * dt)
             ft = None if fwd is None else self.terms.of(fwd)
             c0 = None if loop is None else loop.c
             c = None if loop is None else loop.step(dt, x, in_force_or(ft, rt))
+            if sh is not None:
+                # the shaped targets moved on over the step (16.1): the commands are Eq. 5 on them
+                sh.advance(dt, ref if fwd is None else fwd, self._x, x)
+                self._shaper_gcs.advance(dt, ref, self._x, x)
+                ft, rt = self.terms.of(sh.reference()), self.terms.of(self._shaper_gcs.reference())
         u_0 = self._command(x, rt, c)  # what the GCS's setpoint commands   (5), (15.1)
         env = self.cfg.envelope
         s_0 = None if env is None else env.excess(u_0)
@@ -330,7 +357,8 @@ class Engine:
         else:
             # the command over the step, at both ends, for the setpoint in force
             w0 = self._w
-            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
+            # (the shaped target is continuous: at the step's start it is the last sample's)
+            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev) if sh is None else self._ft_prev, c0)
             self._excess = None
             u_fwd = self._expected(x, in_force_or(ft, rt), c)
             if loop is not None:
@@ -368,6 +396,10 @@ class Engine:
             # nu_j = sum_l sum_i |h_l,i,j| mu_k-l,i   (13.3)
             self.F_ev = shrink(F_hat, self._hist.reshape(-1) @ self._HT)
         self._w, self._x, self._ref_prev, self._terms_prev = w, x, ref, rt
+        if sh is not None:
+            self._ft_prev = ft
+            # the tracking error from the target the vehicle tracks, where the GCS sent a position
+            rt = rt[:5] + (has_p,)
         e_p = position_error(x, rt)
         flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p, self.F_ev)
         out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r, up, lo, sigma, restarted)
@@ -403,7 +435,7 @@ class Engine:
         n_now = cfg.noise_k * np.concatenate([np.full(3, sp), np.full(3, sv)])
         dn = n_now - self.n_bar
         m = self.model
-        w = np.concatenate([m.kp * dn[:3] + m.kv * dn[3:], np.abs(self.interval.L) @ dn])
+        w = np.concatenate([m.kp * dn[:3] + (m.kv + self._kd_noise) * dn[3:], np.abs(self.interval.L) @ dn])
         step = w - self._w_noise
         if np.all(step >= 0) and step.any():
             self._delta = self._delta + self.widening.jump(step)

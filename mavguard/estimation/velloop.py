@@ -95,6 +95,13 @@ class VelocityLoop:
             self._alpha[h] = a
         return a
 
+    def noise_gain(self, h: float) -> np.ndarray:
+        """kd g_d per axis: what telemetry noise of std s on the velocity puts into the
+        command through the D term, kd g_d s in std, with g_d = (1 - a)/h sqrt(2/(1 + a))
+        the std of (15.2)'s output for white noise of unit std (section 15, "Noise")."""
+        a = self.alpha(h)
+        return self.kd * ((1.0 - a) / h * math.sqrt(2.0 / (1.0 + a)))
+
     # -- the velocity setpoint and its limits --------------------------------------
     def v_sp(self, x: np.ndarray, terms: tuple) -> np.ndarray:
         """v_sp before the limits: v_ff + P_pos (p_sp - p) on the axes with a position
