@@ -45,8 +45,8 @@ class Fault:
     """Triggered once from the GCS's loop at flight time ``at``; ``action`` runs in a thread
     (a process restart must not stop the GCS's stream)."""
 
-    def __init__(self, at: float, action, until: float = None):
-        self.at, self.until = at, until
+    def __init__(self, at: float, action):
+        self.at = at
         self.action = action
         self.thread = None
         self.result: dict = {}
