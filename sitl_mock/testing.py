@@ -262,7 +262,7 @@ def vehicle_argv(autopilot: str = "px4", *, speed: float = 1.0, link: str = "udp
     if airborne:
         argv.append("--airborne")
     if initial_position is not None:
-        argv += ["--initial-position", _csv(initial_position)]
+        argv += [f"--initial-position={_csv(initial_position)}"]  # one word: a value may start with "-"
     if scenario is not None:
         argv += ["--scenario", str(scenario)]
     if signing_key is not None:
