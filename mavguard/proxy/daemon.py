@@ -311,9 +311,27 @@ def run(args) -> int:
     return 0
 
 
+FLAGS_KEPT = 500  # flag transitions per vehicle in the summary (the newest)
+
+
+def last_transitions(transitions, keep: int = FLAGS_KEPT) -> list:
+    """The newest ``keep`` transitions of each vehicle, in their order: several vehicles
+    share the list, and a flickering one must not push another's out of the summary."""
+    kept: dict = {}
+    out = []
+    for tr in reversed(transitions):
+        n = kept.get(tr[0], 0)
+        if n < keep:
+            kept[tr[0]] = n + 1
+            out.append(tr)
+    out.reverse()
+    return out
+
+
 def summary(fwd, guard, record, alert, reason: str, wall: float) -> dict:
     flags = [] if alert is None else [
-        {"sysid": s, "t": round(t, 4), "flag": f, "compensated": c} for s, t, f, c in alert.transitions[-500:]]
+        {"sysid": s, "t": round(t, 4), "flag": f, "compensated": c}
+        for s, t, f, c in last_transitions(alert.transitions)]
     return {"event": "stopped", "program": PROGRAM, "reason": reason, "wall_s": round(wall, 3),
             "mode": guard.opts.mode, "frames": fwd.stats(),
             "guard": {**guard.counters, "longest_batch_ms": round(1e3 * guard.longest_batch[0], 3),

@@ -7,7 +7,10 @@
 closes it: ``model px4 kp 1.71/1.71/4 (vehicle)``).  The same numbers go to the
 ``status`` hook as a dict, which the record stage writes to ``/guard/status``; each
 vehicle's entry is its summary (``Guard.summary``), with the model in force under
-"model": every value and its source (params stage).
+"model": every value and its source (params stage).  With several vehicles on the link
+the document's own ``telemetry_rate_hz`` and ``estimator_cost_us`` are the worst of them
+(the lowest rate, the highest mean cost), so that one vehicle's starving telemetry is not
+hidden behind another's; each vehicle's own figures are under "vehicles".
 """
 
 from __future__ import annotations
@@ -81,12 +84,13 @@ class StatusStage:
                   f"{link.get('frames_vehicle_to_gcs', 0)} rewritten {link.get('setpoints_rewritten', 0)}")
         line = "mavguard: " + (" || ".join(parts) if parts else "no vehicle yet") + " | " + frames
         self.write(line)
-        first = next(iter(vehicles.values()), None)
+        rates = [s["telemetry_rate_hz"] for s in vehicles.values() if s["telemetry_rate_hz"] is not None]
+        costs = [s["step_cost_us"]["mean"] for s in vehicles.values() if s.get("step_cost_us") is not None]
         doc = {"frames_gcs_to_vehicle": link.get("frames_gcs_to_vehicle", 0),
                "frames_vehicle_to_gcs": link.get("frames_vehicle_to_gcs", 0),
-               "telemetry_rate_hz": None if first is None else first["telemetry_rate_hz"],
-               "estimator_cost_us": None if first is None or first.get("step_cost_us") is None
-               else first["step_cost_us"]["mean"],
+               # the worst vehicle's (module docstring); with one vehicle, its own
+               "telemetry_rate_hz": min(rates) if rates else None,
+               "estimator_cost_us": max(costs) if costs else None,
                "fail_open_events": g.counters["fail_open_events"],
                "setpoints_rewritten": link.get("setpoints_rewritten", 0),
                "garbage_bytes": link.get("garbage_bytes", 0), "vehicles": vehicles}

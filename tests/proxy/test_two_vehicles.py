@@ -21,13 +21,15 @@ import pytest
 from mavguard import sched
 from mavguard.gcs import LeadIn, tracking_metrics
 from mavguard.recording import iter_mcap_records
+from mavguard.proxy.daemon import last_transitions
+from mavguard.proxy.detect import Estimators
+from mavguard.proxy.status import StatusStage
 from mavguard.testing import DEFAULT_RAMP, default_t0, flag_sequence, shifted_scenario, start_guard
 from sitl_mock.scenario import load_scenario
 from sitl_mock.testing import start_attacker, start_vehicle
 
-from .multi_support import FleetGcs, read_capture, start_mux
-
-pytestmark = pytest.mark.slow
+from .helpers import Harness, heartbeat, lpn
+from .multi_support import FleetGcs, Router, read_capture, start_mux
 
 SPEED = 3.0
 END = 12.0  # paper s: the bias from 5 s acts alone (paper-bias's disturbance starts at 15 s)
@@ -43,6 +45,7 @@ class _Shifted:
         return (p[0] + self.dx, p[1], p[2]), v, a
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["monitor", "compensate"])
 def test_two_vehicles_one_attacked_only_it_is_flagged_and_compensated(mode, tmp_path):
     t0 = default_t0(SPEED)
@@ -140,3 +143,49 @@ def test_two_vehicles_one_attacked_only_it_is_flagged_and_compensated(mode, tmp_
         assert rates[s] == pytest.approx(50.0, rel=0.05)
     assert final["mux"]["counters"]["frames_unknown_target"] == 0
     assert g["guard"]["stage_errors"] == 0
+
+
+# --------------------------------------------------------------------------------------
+# in process: the multiplexer's rule, the status and the summary with several vehicles
+# --------------------------------------------------------------------------------------
+
+def test_router_sends_each_frame_to_its_target_system_and_broadcasts_the_rest():
+    from .helpers import pack, setpoint
+    from pymavlink.dialects.v20 import ardupilotmega as M
+
+    r = Router([1, 2])
+    to1, to2 = setpoint(target=1), setpoint(target=2)
+    hb = heartbeat(sysid=255, mav_type=6, autopilot=8)
+    req = pack(M.MAVLink_param_request_read_message(2, 1, b"MPC_XY_P", -1), 255, 191)
+    (leg, data, _), = r.route(to1)
+    assert leg == 1 and data is to1  # a datagram for one vehicle passes as it is
+    legs = {s: data for s, data, _ in r.route(to1 + hb + to2 + req)}
+    assert legs == {1: to1 + hb, 2: hb + to2 + req}
+    assert r.route(setpoint(target=7)) == [] and r.counters["frames_unknown_target"] == 1
+
+
+def test_status_reports_the_worst_vehicle_at_top_and_each_under_vehicles():
+    """Vehicle 1 at 50 Hz, vehicle 2 at 10 Hz: the document's rate is 10 Hz (before: the
+    first vehicle's, 50 Hz, which hid the starving one)."""
+    lines = []
+    est = Estimators(lambda mode: None, "monitor")
+    st = StatusStage(est, 0.0, write=lines.append)
+    h = Harness([st])
+    h.from_vehicle(heartbeat(sysid=1), heartbeat(sysid=2))
+    for k in range(150):
+        t = 1.0 + k * 0.02
+        frames = [lpn(t, sysid=1)] + ([lpn(t, sysid=2)] if k % 5 == 0 else [])
+        h.from_vehicle(*frames)
+    doc = st.emit()
+    assert doc["vehicles"]["1"]["telemetry_rate_hz"] == pytest.approx(50.0)
+    assert doc["vehicles"]["2"]["telemetry_rate_hz"] == pytest.approx(10.0)
+    assert doc["telemetry_rate_hz"] == pytest.approx(10.0)
+    assert "sys 1 " in lines[-1] and "sys 2 " in lines[-1]
+
+
+def test_summary_keeps_each_vehicles_newest_transitions():
+    """A vehicle whose flag flickers 600 times must not push the other's one transition out."""
+    trs = [(2, 1.0, 1, False)] + [(1, 2.0 + k, k % 2, False) for k in range(600)]
+    kept = last_transitions(trs, keep=500)
+    assert kept[0] == (2, 1.0, 1, False)
+    assert len(kept) == 501 and kept[1:] == trs[101:]
