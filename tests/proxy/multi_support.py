@@ -57,7 +57,8 @@ def _field_size(cls, name: str) -> int:
 
 
 class Router:
-    """The multiplexer's rule, sans-I/O: the datagram from the guard -> [(sysid, bytes)]."""
+    """The multiplexer's rule, sans-I/O: a datagram from the guard -> [(sysid, bytes, frames)]
+    (the bytes to hand to that vehicle's leg, and the frames they hold)."""
 
     def __init__(self, sysids: Sequence[int]):
         from mavguard.protocol import Frame, split
