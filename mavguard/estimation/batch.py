@@ -20,7 +20,7 @@ from typing import Optional
 
 import numpy as np
 
-from .calllog import RESTART, CallLog, in_force_or, take
+from .calllog import COAST_REF, RESTART, CallLog, in_force_or, take
 from .model import Reference, control, position_error
 from .outputs import RunResult
 from .system import OUT
@@ -88,6 +88,9 @@ def run_log(engine, log: CallLog) -> RunResult:
             i = evr[e]
             if i == RESTART:
                 engine.restart()
+            elif i == COAST_REF:
+                x = log.ev_x[e]
+                engine.coast(evt[e], x[:3], x[3:])
             else:
                 te = evt[e]
                 engine.forwarded(tab.ref(i), None if te != te else te)
@@ -142,10 +145,10 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     while k < n_all and k - k0 < engine.FAST_MAX:
         e1 = e
         if k > k0:
-            while e1 < ne and evb[e1] == k and evr[e1] != RESTART:
+            while e1 < ne and evb[e1] == k and evr[e1] >= 0:
                 e1 += 1
             if e1 < ne and evb[e1] == k:
-                break  # a restart before sample k: step() handles it
+                break  # a restart or a coast before sample k: run_log makes it
         tk = T[k]
         if int(round((tk - t_last) * 1e6)) != key or with_att[k] != has_att:
             break

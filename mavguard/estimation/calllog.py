@@ -12,17 +12,19 @@ samples, 60,000 setpoints) is a few arrays instead of 100,000 Python objects:
   as the producer likes;
 * the samples in call order: ``t``, ``p``, ``v``, ``att`` (roll, pitch, yaw, p, q, r;
   a row of NaN where the sample had no attitude) and ``ref`` (the trusted reference);
-* the other calls in call order: ``forwarded`` reports and restarts, with ``ev_ref``
-  the reference (``RESTART``, -1, for a restart), ``ev_t`` the time sent (NaN:
-  ``t_sent`` None) and ``ev_before`` the index of the first sample stepped after the
-  call (after the last sample: ``len(t)``).
+* the other calls in call order: ``forwarded`` reports, restarts and coasts, with
+  ``ev_ref`` the reference (``RESTART``, -1, for a restart; ``COAST``, -2, for a
+  ``coast(t, p, v)``: the sample in ``ev_x``), ``ev_t`` the time sent (NaN:
+  ``t_sent`` None; a coast's t) and ``ev_before`` the index of the first sample
+  stepped after the call (after the last sample: ``len(t)``); ``ev_x`` (e, 6) is the
+  coasted sample's [p; v] (NaN for the other calls).
 
 ``take`` and ``in_force_or`` are the rule for which reported setpoint is in force over
 a step, used by ``Engine.step`` and the batch path alike.
 
 ``from_calls`` and ``to_calls`` convert from and to the list form of ``Engine.run``
-(items ``(t, p, v, ref, attitude)``, ``(FORWARDED, setpoint, t_sent)``, None for a
-restart); ``to_calls(log) == calls`` element for element, to the bit.
+(items ``(t, p, v, ref, attitude)``, ``(FORWARDED, setpoint, t_sent)``, ``(COAST, t, p,
+v)``, None for a restart); ``to_calls(log) == calls`` element for element, to the bit.
 """
 
 from __future__ import annotations
@@ -37,10 +39,12 @@ import numpy as np
 
 from .model import Reference
 
-__all__ = ["CallLog", "FORWARDED", "RESTART", "in_force_or", "take"]
+__all__ = ["CallLog", "COAST", "FORWARDED", "RESTART", "in_force_or", "take"]
 
 FORWARDED = "forwarded"  # the tag of a forwarded report in the list form (engine.FORWARDED)
+COAST = "coast"  # the tag of a coast in the list form; its ev_ref is COAST_REF
 RESTART = -1  # ev_ref of a restart
+COAST_REF = -2  # ev_ref of a coast
 
 
 _NAN6 = (np.nan,) * 6  # the attitude row of a sample without one
@@ -61,9 +65,12 @@ class CallLog:
     ev_t: np.ndarray  # (e,)
     ev_ref: np.ndarray  # (e,) int; RESTART for a restart
     ev_before: np.ndarray  # (e,) int, non-decreasing
+    ev_x: Optional[np.ndarray] = None  # (e, 6): a coast's [p; v], NaN for the other calls
 
     def __post_init__(self):
         self._refs: dict[int, Reference] = {}
+        if self.ev_x is None:
+            self.ev_x = np.full((self.ev_t.shape[0], 6), np.nan)
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -88,11 +95,11 @@ class CallLog:
         m, e, r = len(self), self.ev_t.shape[0], self.ref_p.shape[0]
         shapes = {"ref_v": (self.ref_v, (r, 3)), "ref_a": (self.ref_a, (r, 3)), "ref_yaw": (self.ref_yaw, (r,)),
                   "p": (self.p, (m, 3)), "v": (self.v, (m, 3)), "att": (self.att, (m, 6)), "ref": (self.ref, (m,)),
-                  "ev_ref": (self.ev_ref, (e,)), "ev_before": (self.ev_before, (e,))}
+                  "ev_ref": (self.ev_ref, (e,)), "ev_before": (self.ev_before, (e,)), "ev_x": (self.ev_x, (e, 6))}
         for name, (a, shape) in shapes.items():
             if a.shape != shape:
                 raise ValueError(f"CallLog.{name} has shape {a.shape}, expected {shape}")
-        for name, idx, lo in (("ref", self.ref, 0), ("ev_ref", self.ev_ref, RESTART)):
+        for name, idx, lo in (("ref", self.ref, 0), ("ev_ref", self.ev_ref, COAST_REF)):
             if idx.size and (idx.min() < lo or idx.max() >= r):
                 raise ValueError(f"CallLog.{name} points outside the reference table")
         pos = self.ev_before
@@ -108,6 +115,7 @@ class CallLog:
         samples: list = []
         seq: list = []  # the reference of each sample and each report, in call order
         ev_t, ev_obj, ev_before = [], [], []  # ev_obj: the report's reference, None for a restart
+        ev_x: dict = {}  # call index -> a coast's [p; v]
         nan = np.nan
         add_sample, add_seq = samples.append, seq.append
         for c in calls:
@@ -117,6 +125,12 @@ class CallLog:
                 ev_before.append(len(samples))
                 continue
             c0 = c[0]
+            if c0 is COAST or c0 == COAST:
+                ev_x[len(ev_t)] = (*c[2], *c[3])
+                ev_t.append(float(c[1]))
+                ev_obj.append(COAST)
+                ev_before.append(len(samples))
+                continue
             if c0 is FORWARDED or c0 == FORWARDED:
                 te = c[2] if len(c) > 2 else None
                 ev_t.append(nan if te is None else float(te))
@@ -144,8 +158,11 @@ class CallLog:
                   np.array(att, dtype=float).reshape(-1, 6),
                   np.array([pos[id(r)] for r in map(itemgetter(3), samples)], dtype=np.int64),
                   np.array(ev_t, dtype=float),
-                  np.array([RESTART if r is None else pos[id(r)] for r in ev_obj], dtype=np.int64),
+                  np.array([RESTART if r is None else COAST_REF if r is COAST else pos[id(r)] for r in ev_obj],
+                           dtype=np.int64),
                   np.array(ev_before, dtype=np.int64))
+        for i, x in ev_x.items():
+            log.ev_x[i] = x
         log._refs = {i: r for i, r in enumerate(rows)}
         return log
 
@@ -156,8 +173,12 @@ class CallLog:
         for k in range(len(self) + 1):
             while e < ne and self.ev_before[e] == k:
                 i, te = int(self.ev_ref[e]), self.ev_t[e]
-                out.append(None if i == RESTART else
-                           (FORWARDED, self.reference(i), None if np.isnan(te) else float(te)))
+                if i == COAST_REF:
+                    x = self.ev_x[e]
+                    out.append((COAST, float(te), tuple(float(c) for c in x[:3]), tuple(float(c) for c in x[3:])))
+                else:
+                    out.append(None if i == RESTART else
+                               (FORWARDED, self.reference(i), None if np.isnan(te) else float(te)))
                 e += 1
             if k < len(self):
                 out.append((float(self.t[k]), tuple(float(x) for x in self.p[k]),

@@ -65,7 +65,6 @@ from .system import OUT, StackedSystem
 from .uio import UIO
 from .noise import NoiseEstimate
 from .velloop import VelocityLoop
-from .apshaping import GuidedShaper
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -161,12 +160,6 @@ class Engine:
         # the autopilot's velocity loop beyond Eq. 5 (PX4: I, D and the velocity limits;
         # velloop.py, section 15), or None: Eq. 5 alone
         self.loop = loop
-        # ArduCopter GUIDED's kinematic target (apshaping.py, section 16), or None: the
-        # commands are evaluated on the setpoints themselves.  One for the setpoint in force
-        # at the vehicle, one for the GCS's own (u_0).
-        self.shaper = GuidedShaper.of(m)
-        self._shaper_gcs = GuidedShaper.of(m) if self.shaper is not None else None
-        self._ft_prev = None  # the shaped target's terms at the last sample
         self.comp = Compensator(config.compensation, config.rho, config.phi, config.u_max)
         self._engages = config.compensation != "none"
         self._engage_at = tuple(config.engage_threshold.tolist())
@@ -198,6 +191,7 @@ class Engine:
         self._ref_prev: Optional[Reference] = None  # the GCS's reference at the last sample
         self._terms_prev = None  # and its terms of Eq. 5
         self.fwd: Optional[Reference] = None  # the setpoint in force at the vehicle (forwarded())
+        self._loop_t: Optional[float] = None  # the velocity loop's last sample (step or coast)
         self._events: list = []  # (vehicle time, setpoint) sent since the last sample
         self._reset_validity()
 
@@ -239,13 +233,8 @@ class Engine:
 
     def _command(self, x, terms, c) -> np.ndarray:
         """The command of the setpoint ``terms`` at state ``x``: Eq. 5, plus the velocity
-        loop's terms (15.1) where the vehicle has one (``c``: its state at the sample); on
-        ArduCopter's shaped target (``terms``), plus its sqrt controller's nonlinear part (16.3)."""
+        loop's terms (15.1) where the vehicle has one (``c``: its state at the sample)."""
         u = control(x, terms)
-        if self.shaper is not None:
-            corr = self.shaper.correction(x, terms)
-            if corr is not None:
-                u = u + corr
         if c is None:
             return u
         lim = self.loop.limit(x, terms)
@@ -322,28 +311,18 @@ class Engine:
             self.restart()
             restarted = True
         rt = self.terms.of(ref)
-        loop, sh = self.loop, self.shaper
-        has_p = rt[5]
+        loop = self.loop
         if self.t is None:
             fwd = self._in_force(t)
             ft = rt if fwd is None else self.terms.of(fwd)
-            c = None if loop is None else loop.start(x, ft)
-            if sh is not None:
-                # the target starts at the vehicle's state (init_xy/z_controller, 16.2)
-                sh.start(x, ref if fwd is None else fwd)
-                self._shaper_gcs.start(x, ref)
-                ft, rt = self.terms.of(sh.reference()), self.terms.of(self._shaper_gcs.reference())
+            c = None if loop is None else self._loop_resume(t, x, ft)
         else:
             dt = t - self.t
             fwd = self._in_force(self.t + 0.5 * dt)
             ft = None if fwd is None else self.terms.of(fwd)
             c0 = None if loop is None else loop.c
             c = None if loop is None else loop.step(dt, x, in_force_or(ft, rt))
-            if sh is not None:
-                # the shaped targets moved on over the step (16.1): the commands are Eq. 5 on them
-                sh.advance(dt, ref if fwd is None else fwd, self._x, x)
-                self._shaper_gcs.advance(dt, ref, self._x, x)
-                ft, rt = self.terms.of(sh.reference()), self.terms.of(self._shaper_gcs.reference())
+        self._loop_t = t
         u_0 = self._command(x, rt, c)  # what the GCS's setpoint commands   (5), (15.1)
         env = self.cfg.envelope
         s_0 = None if env is None else env.excess(u_0)
@@ -357,8 +336,7 @@ class Engine:
         else:
             # the command over the step, at both ends, for the setpoint in force
             w0 = self._w
-            # (the shaped target is continuous: at the step's start it is the last sample's)
-            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev) if sh is None else self._ft_prev, c0)
+            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
             self._excess = None
             u_fwd = self._expected(x, in_force_or(ft, rt), c)
             if loop is not None:
@@ -396,10 +374,6 @@ class Engine:
             # nu_j = sum_l sum_i |h_l,i,j| mu_k-l,i   (13.3)
             self.F_ev = shrink(F_hat, self._hist.reshape(-1) @ self._HT)
         self._w, self._x, self._ref_prev, self._terms_prev = w, x, ref, rt
-        if sh is not None:
-            self._ft_prev = ft
-            # the tracking error from the target the vehicle tracks, where the GCS sent a position
-            rt = rt[:5] + (has_p,)
         e_p = position_error(x, rt)
         flag, compd, on, x_tilde, r, u_c, sigma = self.conclude(dt, dt, x, X, Y, e_p, self.F_ev)
         out = Output(t, flag, compd, on, F_hat, u_c, e_p, x_tilde, r, up, lo, sigma, restarted)
@@ -410,6 +384,35 @@ class Engine:
                 self.set_noise(*nz.held)
         self.last = out
         return out
+
+    def _loop_resume(self, t: float, x: np.ndarray, terms) -> np.ndarray:
+        """The velocity loop at the first sample after a (re)start: continued from its
+        last sample (a step or a ``coast``) when that is at most max_gap before, else
+        started again (``VelocityLoop.start``: the integrator kept)."""
+        lt = self._loop_t
+        if lt is not None and 0.0 < t - lt <= self.cfg.max_gap:
+            return self.loop.step(t - lt, x, terms)
+        return self.loop.start(x, terms)
+
+    def coast(self, t: float, p, v) -> None:
+        """A telemetry sample while the estimator is paused and the vehicle still flies
+        the setpoint in force (the GCS's stream stopped, detect.py): only the vehicle's
+        velocity loop follows it, whose integrator keeps integrating on the vehicle
+        (section 15).  Without a loop, nothing."""
+        if self.loop is None:
+            return
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
+        if not math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5]):
+            return
+        lt = self._loop_t
+        if lt is not None and t <= lt:
+            return
+        fwd = self._in_force(t)
+        ref = fwd if fwd is not None else self._ref_prev
+        if ref is None:
+            return
+        self._loop_resume(t, x, self.terms.of(ref))
+        self._loop_t = t
 
     def allowance(self, X, u_0, s_0, dt, peak, frozen: bool = False):
         """mu of (13.1) for one sample or rows, and the transient's size held

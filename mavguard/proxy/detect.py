@@ -268,6 +268,8 @@ class DetectStage:
             reason = v.ref_problem or "no setpoint from the GCS yet"
         elif smp.ref_t is None or smp.t - smp.ref_t > opts.ref_timeout:
             reason = "setpoints stopped"
+            # the vehicle still flies the setpoint in force: its velocity loop integrates on
+            est.engine.coast(smp.t, smp.p, smp.v)
         if reason is not None:
             self._pause(v, est, reason)
             return

@@ -20,7 +20,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..estimation.calllog import RESTART, CallLog
+from ..estimation.calllog import COAST, RESTART, CallLog
 from ..estimation.engine import FORWARDED, Engine
 from ..proxy.detect import DetectStage, Estimators
 from ..proxy.guard import Guard, GuardOptions
@@ -63,6 +63,9 @@ class _Collect:
 
     def forwarded(self, ref, t=None) -> None:
         self.calls.append((FORWARDED, ref, t))
+
+    def coast(self, t, p, v) -> None:
+        self.calls.append((COAST, t, p, v))
 
 
 class _Events:

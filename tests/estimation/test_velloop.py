@@ -131,3 +131,66 @@ def test_an_engine_with_the_loop_steps_and_feeds_it_to_its_command():
     from mavguard.estimation.model import control
     a = control(x, tr) + eng.loop.c
     assert np.allclose(u, [a[0] * (9.80665 - a[2]) / 9.80665, a[1] * (9.80665 - a[2]) / 9.80665, a[2]])
+
+
+def _px4_engine():
+    from dataclasses import replace
+
+    from mavguard.config import GuardConfig
+    from mavguard.estimation.engine import Engine
+    from mavguard.estimation.gains import load_gains
+    from mavguard.paths import shipped
+
+    cfg = GuardConfig.load(str(shipped("guard.toml")))
+    ec = cfg.engine_config(load_gains(shipped("gains/default.json")), compensation="none")
+    model = VehicleModel(kp=[1.71, 1.71, 4.0], kv=[1.8, 1.8, 4.0], structure="px4", ki=[0.4, 0.4, 2.0],
+                         kd=[0.2, 0.2, 0.0], vel_max=[12.0, 3.0, 1.5], lag=ec.model.lag)
+    return lambda: Engine(replace(ec, model=model))
+
+
+def _coasting_calls():
+    """A PX4 vehicle flying to a setpoint 2 m away; the GCS's stream stops for 1.5 s (the
+    guard coasts, then restarts its estimator) and resumes."""
+    from mavguard.estimation.calllog import COAST
+
+    ref = Reference(position=(2.0, 0.0, -5.0))
+    x = np.array([0.0, 0.0, -5.0, 0.0, 0.0, 0.0])
+    calls = []
+    for k in range(300):
+        t = 0.02 * k
+        acc = 1.71 * (2.0 - x[0]) - 1.8 * x[3]
+        x = x + 0.02 * np.array([x[3], x[4], x[5], acc, 0.0, 0.0])
+        p, v = tuple(float(c) for c in x[:3]), tuple(float(c) for c in x[3:])
+        if 100 <= k < 175:
+            calls.append((COAST, t, p, v))
+        else:
+            if k == 175:
+                calls.append(None)  # the estimator starts again
+            calls.append((t, p, v, ref, None))
+    return calls
+
+
+def test_a_pause_coasts_the_integrator_and_the_batch_path_makes_the_same_calls():
+    from mavguard.estimation.calllog import CallLog
+
+    make = _px4_engine()
+    calls = _coasting_calls()
+    log = CallLog.from_calls(calls)
+    assert log.to_calls() == calls  # the list form, to the bit
+    live = make()
+    outs = []
+    for c in calls:
+        if c is None:
+            live.restart()
+        elif c[0] == "coast":
+            live.coast(*c[1:])
+        else:
+            outs.append(live.step(*c))
+    # the integrator went on integrating through the pause
+    paused = make()
+    for c in calls[:100]:
+        paused.step(*c)
+    assert abs(live.loop.I[0] - paused.loop.I[0]) > 0.05
+    batch = make().run_log(log)
+    assert np.allclose(batch.F_hat, np.array([o.F_hat for o in outs]), atol=1e-9, rtol=0)
+    assert list(batch.flag) == [o.flag for o in outs]

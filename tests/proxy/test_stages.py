@@ -38,6 +38,9 @@ class FakeEngine:
     def forwarded(self, ref, t=None):
         self.sent.append(ref)
 
+    def coast(self, t, p, v):
+        self.coasted = getattr(self, "coasted", 0) + 1
+
     def step(self, t, p, v, ref, attitude=None):
         self.calls.append((t, tuple(p), ref, attitude))
         if self.fail_at is not None and t >= self.fail_at:
