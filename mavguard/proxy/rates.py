@@ -39,13 +39,14 @@ import math
 import struct
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Optional
 
 from mavguard.protocol.frames import IFLAG_SIGNED, MAGIC_V1, MAGIC_V2, CrcStatus, Frame, build_frame, join, split
 from mavguard.protocol.crc import CRC_EXTRA
 from mavguard.protocol.signing import sign_frame, signature_valid
 
 from .autopilot import AUTOPILOT_ARDUPILOT
+from .linksec import GatedLink
 
 __all__ = ["RateMerger", "RateLink", "RateRequest", "parse_request", "effective_rate", "RATE_IDS",
            "STREAM_ALL", "STREAM_POSITION", "STREAM_EXTRA1"]
@@ -284,29 +285,7 @@ class RateMerger:
         return new
 
 
-class RateLink:
-    """A transport whose received datagrams (from the GCS) pass ``admit`` first: what the
-    forwarding loop reads, forwards, queues and records is the merged request."""
-
-    def __init__(self, inner, admit: Callable[[bytes], bytes]):
-        self.inner = inner
-        self.admit = admit
-
-    def __getattr__(self, name):  # url, peers, local_address, endpoint, close ...
-        return getattr(self.inner, name)
-
-    def fileno(self) -> int:
-        return self.inner.fileno()
-
-    def send(self, data: bytes) -> None:
-        self.inner.send(data)
-
-    def recv_one(self) -> Optional[bytes]:
-        data = self.inner.recv_one()
-        return None if data is None else self.admit(data)
-
-    def recv(self, limit: int = 64) -> list:
-        return [(self.admit(data), addr) for data, addr in self.inner.recv(limit)]
-
-    def counters(self) -> dict:
-        return self.inner.counters()
+# The GCS link with its datagrams through ``RateMerger.admit`` first, so that what the
+# forwarding loop reads, forwards, queues and records is the merged request: the signing
+# gates' transport wrapper, with a gate that rewrites and never drops.
+RateLink = GatedLink
