@@ -73,6 +73,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "(default: the config's [compensation] latency)")
     p.add_argument("--record", metavar="OUT.mcap", help="record raw frames and decoded channels to MCAP")
     p.add_argument("--tlog", metavar="OUT.tlog", help="record both directions to a tlog (MAVProxy, QGC)")
+    p.add_argument("--foxglove", metavar="[HOST:]PORT",
+                   help="serve the decoded channels of --record (state, reference, estimate, flag, "
+                        "residuals, status, events) live over the Foxglove WebSocket protocol on "
+                        "HOST:PORT (default host 127.0.0.1; port 0: a free port, named in the ready "
+                        "line); docs/proxy.md, 'Live view'")
     p.add_argument("--signing-key-file", metavar="FILE",
                    help="MAVLink 2 signing key: a file holding 64 hex digits or a passphrase (hashed as "
                         "MAVProxy's 'signing setup' does: SHA-256); default: the config's [signing] "
@@ -225,12 +230,25 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg))
     if record is not None:
         record.estimators = estimators
+    live = None
+    if getattr(args, "foxglove", None) is not None:  # the SDK is imported only then
+        from .liveview import LiveViewError, LiveViewStage, parse_address
+        try:
+            live = LiveViewStage(*parse_address(args.foxglove), estimators)
+        except LiveViewError as exc:
+            gcs.close()
+            vehicle.close()
+            if record is not None:
+                record.done()
+            raise UserError(str(exc)) from None
     compensate = CompensateStage(estimators, args.mode == "compensate", key, refresh=not args.no_refresh)
     alert = AlertStage(estimators, statustext=not args.no_statustext, warmup=cfg.detector.warmup)
     params = ParamsStage(cfg, estimators)
     telemetry = TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests)
     stages = [DetectStage(estimators), compensate, telemetry,
               params, alert, sig.stage, policy, StatusStage(estimators, args.status_interval)]
+    if live is not None:  # before the record stage: /guard/status carries its counters
+        stages.append(live)
     if record is not None:
         stages.append(record)
     if extra_stages is not None:
@@ -250,6 +268,8 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
             "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg)}
+    if live is not None:
+        info["foxglove"] = live.url
     info.update(sig.info())
     info.update(policy_info)
     for text in sig.warnings:
@@ -339,6 +359,7 @@ def summary(fwd, guard, record, alert, reason: str, wall: float) -> dict:
                       "longest_loop_gap_ms": round(1e3 * fwd.longest_gap, 3)},
             "vehicles": {str(k): guard.summary(v) for k, v in guard.vehicles.items()},
             "flags": flags, "recording": {} if record is None else record.counts(),
+            "liveview": next((s.document() for s in guard.stages if type(s).__name__ == "LiveViewStage"), None),
             "signing": next((s.document() for s in guard.stages if isinstance(s, linksec.SigningStage)), None),
             "link": next((s.document() for s in guard.stages if hasattr(s, "ledger")), None),
             "worker_error": None if fwd._worker_error is None else repr(fwd._worker_error)}
