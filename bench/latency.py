@@ -2,6 +2,7 @@
 
     python bench/latency.py                    # all paths, ~1 min
     python bench/latency.py --seconds 3 --paths direct,asyncio,compensate --json out.json
+    python bench/latency.py --paths direct,asyncio,compensate --live-view   # with a Foxglove viewer
 
 Paths (each between the same two UDP ends of this process, on 127.0.0.1; with two or
 more CPUs the ends run on one and the forwarder on another, so that the scheduler's
@@ -31,6 +32,12 @@ its slot freed after 50 ms).  Frames per second delivered, both directions toget
 Estimator cost: ``Engine.step`` per telemetry sample on the paper's bias scenario in
 process (``mavguard.sim``), without and with compensation; and what the guard itself
 measured during the compensate run.
+
+Live view (``--live-view``): the guard paths run with ``--foxglove 127.0.0.1:0`` and a
+Foxglove WebSocket client (a subprocess of this script, on the traffic ends' CPU, as a
+viewer on another machine would be) subscribed to every channel, so the guard serialises
+and sends every message; the messages it got are printed per path.  Compare the
+latencies to a run without the option.
 
 The figures depend on the machine; the ratios are the point.  Nothing is asserted.
 """
@@ -101,6 +108,46 @@ async def _forward(gcs_port: int, vehicle_port: int) -> None:
     print(json.dumps({"event": "ready", "program": "asyncio-forwarder",
                       "gcs": f"udpin:127.0.0.1:{g.get_extra_info('sockname')[1]}"}), flush=True)
     await stop.wait()
+
+
+def _viewer(url: str) -> None:
+    """A Foxglove WebSocket client subscribed to every channel, counting the messages it
+    gets until SIGTERM; prints {"messages": {topic: n}} (``--live-view``)."""
+    import websockets
+
+    counts: dict = {}
+
+    async def watch():
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(s, stop.set)
+        async with websockets.connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
+                                      proxy=None) as ws:
+            topics: dict = {}
+            print(json.dumps({"event": "ready", "program": "foxglove-viewer"}), flush=True)
+
+            async def pump():
+                while True:
+                    m = await ws.recv()
+                    if isinstance(m, str):
+                        d = json.loads(m)
+                        if d.get("op") == "advertise":
+                            subs = []
+                            for c in d["channels"]:
+                                topics[c["id"]] = c["topic"]
+                                subs.append({"id": c["id"], "channelId": c["id"]})
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif m[:1] == b"\x01":
+                        t = topics.get(int.from_bytes(m[1:5], "little"), "?")
+                        counts[t] = counts.get(t, 0) + 1
+
+            task = asyncio.create_task(pump())
+            await stop.wait()
+            task.cancel()
+
+    asyncio.run(watch())
+    print(json.dumps({"messages": counts}), flush=True)
 
 
 # --------------------------------------------------------------------------------------
@@ -216,8 +263,18 @@ class Path_:
     def __init__(self, name, proc=None, gcs_port=None, guard=None):
         self.name, self.proc, self.gcs_port, self.guard = name, proc, gcs_port, guard
         self.summary = None
+        self.viewer = None  # the Foxglove client of --live-view
+        self.viewed = None
 
     def stop(self):
+        if self.viewer is not None and self.viewer.poll() is None:
+            self.viewer.send_signal(signal.SIGTERM)
+            try:
+                out, _ = self.viewer.communicate(timeout=10)
+                self.viewed = json.loads(out.strip().splitlines()[-1])["messages"]
+            except (subprocess.TimeoutExpired, ValueError, IndexError, KeyError):
+                self.viewer.kill()
+                self.viewer.wait()
         if self.guard is not None:
             self.summary = self.guard.stop()
         elif self.proc is not None and self.proc.poll() is None:
@@ -233,6 +290,7 @@ class Path_:
 
 
 GUARD_EXTRA: list = []  # extra proxy options (--guard-args)
+LIVE_VIEW: list = []  # [True]: --live-view
 ENDS_CPUS: set = set()  # where this process and its sender run
 FORWARDER_CPUS: set = set()  # where the forwarder runs
 
@@ -270,9 +328,17 @@ def start_path(name: str, ends: Ends) -> Path_:
 
         mode = "monitor" if name == "monitor" else "compensate"
         extra = (["--pipeline", "thread"] if name.endswith("thread") else []) + GUARD_EXTRA
+        if LIVE_VIEW:
+            extra += ["--foxglove", "127.0.0.1:0"]
         g = start_guard(f"udpout:127.0.0.1:{ends.veh_port}", mode=mode, status_interval=0, extra_args=extra)
         _pin_all(g.pid, FORWARDER_CPUS)
-        return Path_(name, gcs_port=g.port, guard=g)
+        path = Path_(name, gcs_port=g.port, guard=g)
+        if LIVE_VIEW:
+            path.viewer = subprocess.Popen([sys.executable, __file__, "--viewer", g.ready["foxglove"]],
+                                           stdout=subprocess.PIPE, text=True, start_new_session=True)
+            path.viewer.stdout.readline()  # connected
+            pin(path.viewer.pid, ENDS_CPUS)
+        return path
     if name == "mavproxy":
         port = _free_port()
         proc = subprocess.Popen(
@@ -494,12 +560,19 @@ def main(argv=None) -> int:
     ap.add_argument("--guard-args", default="", help="more mavguard proxy options, space-separated")
     ap.add_argument("--no-pin", action="store_true",
                     help="do not pin the traffic ends and the forwarder to separate CPUs")
+    ap.add_argument("--live-view", action="store_true",
+                    help="run the guard paths with --foxglove and a Foxglove client subscribed to every channel")
     ap.add_argument("--forwarder", type=int, metavar="VEHICLE_PORT", help=argparse.SUPPRESS)
+    ap.add_argument("--viewer", metavar="URL", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.forwarder:
         asyncio.run(_forward(0, args.forwarder))
         return 0
+    if args.viewer:
+        _viewer(args.viewer)
+        return 0
     GUARD_EXTRA[:] = args.guard_args.split()
+    LIVE_VIEW[:] = [True] if args.live_view else []
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
     if ncpu >= 2 and not args.no_pin:
         cpus = sorted(os.sched_getaffinity(0))
@@ -539,6 +612,10 @@ def main(argv=None) -> int:
                             "steps": v.get("steps"), "fail_open": v.get("fail_open"),
                             "fail_open_events": path.summary["guard"]["fail_open_events"],
                             "refreshes": path.summary["frames"]["guard_frames_to_vehicle"]}
+            if path.summary.get("liveview"):
+                lv = path.summary["liveview"]
+                res["live_view"] = {"viewer_messages": path.viewed, "sent": lv["sent"], "dropped": lv["dropped"],
+                                    "max_queue_depth": lv["max_queue_depth"]}
         results[name] = res
         print(f"  {name}: median {lat['median_us']:.0f} us, p99 {lat['p99_us']:.0f} us, "
               f"{thr['frames_per_s']:.0f} frames/s", flush=True)
@@ -564,6 +641,13 @@ def main(argv=None) -> int:
             print(f"{name}: flag {g['flag']}, setpoints rewritten {g['setpoints_rewritten']}, corrections "
                   f"refreshed {g['refreshes']}, estimator {g['step_cost_us']} us per sample, steps "
                   f"{g['steps']}, fail-open events {g['fail_open_events']}")
+    for name, r in results.items():
+        lv = r.get("live_view")
+        if lv:
+            got = lv["viewer_messages"] or {}
+            print(f"{name} live view: the viewer got {sum(got.values())} messages ({got.get('/guard/state', 0)} "
+                  f"state), the guard sent {lv['sent']}, dropped {lv['dropped']}, queue depth <= "
+                  f"{lv['max_queue_depth']}")
     if not args.no_estimator:
         cost = estimator_cost()
         results["estimator_us_per_sample"] = cost
