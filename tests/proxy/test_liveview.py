@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 import struct
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -64,6 +66,34 @@ def test_a_full_queue_drops_and_counts_and_never_blocks():
     finally:
         live.done()
     assert live.unsubscribed == 2 and live.document()["sent"] == 0  # no client: not serialised
+
+
+LAYOUT = Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json"
+
+
+def layout_paths() -> list[tuple[str, str]]:
+    """(topic, first field) of every message path in docs/foxglove-layout.json."""
+    doc = json.loads(LAYOUT.read_text())
+    out = []
+    for cfg in doc["configById"].values():
+        values = [p["value"] for p in cfg.get("paths", [])] + [cfg[k] for k in ("path", "topicPath") if k in cfg]
+        for v in values:
+            m = re.fullmatch(r"(/[\w/]+)(\{[^}]*\})?(?:\.(\w+))?.*", v)
+            assert m, v
+            out.append((m.group(1), m.group(3)))
+    return out
+
+
+def test_the_layout_is_whole_and_names_served_topics():
+    doc = json.loads(LAYOUT.read_text())
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(doc["layout"])) == sorted(doc["configById"])
+    assert doc["globalVariables"]["sysid"] == 1  # the {sysid==$sysid} filters
+    for topic, _ in layout_paths():
+        assert topic in TOPICS
 
 
 # --------------------------------------------------------------------------------------
@@ -180,6 +210,8 @@ def test_a_foxglove_client_gets_the_channels_live_at_the_telemetry_rate(mavguard
             assert "sysid" in doc and "t_vehicle" in doc, topic
             some = next(iter(recorded[topic].values()))
             assert set(doc) == set(some), topic
+    for topic, field in layout_paths():  # the layout plots fields the guard sends
+        assert field is None or field in got["docs"][topic], (topic, field)
     states = recorded["/guard/state"]
     assert set(got["log_times"]["/guard/state"]) <= set(states)
     first = got["docs"]["/guard/state"]
