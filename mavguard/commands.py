@@ -190,10 +190,17 @@ def _cmd_design(args) -> int:
 
 # -- mavguard identify ----------------------------------------------------------------
 def add_identify(sub):
-    i = sub.add_parser("identify", help="identify the vehicle's response lag from a step response",
-                       description="Step the commanded acceleration of the mock's plant on each axis, fit "
-                                   "a second-order lag to the achieved acceleration, and print the "
-                                   "[vehicle] lag_wn / lag_zeta for the guard configuration.")
+    i = sub.add_parser("identify", help="fit the vehicle model to a recorded flight, or identify the mock's lag",
+                       description="With FILE (a tlog or an MCAP of a nominal flight with the GCS's setpoints): "
+                                   "read it through the guard, fit Eq. 5's gains kp and kv and a second-order "
+                                   "response lag per axis (PX4: also the velocity loop's ki and kd) and the "
+                                   "telemetry's noise, print the fit's quality and, with --out, write a guard "
+                                   "configuration with them. Without FILE: step the commanded acceleration of "
+                                   "the mock's plant (--plant) and print its lag.")
+    i.add_argument("file", nargs="?", metavar="FILE", help="a recorded nominal flight (.tlog or .mcap)")
+    i.add_argument("--out", metavar="TOML", help="with FILE: write the fitted model as a guard configuration")
+    i.add_argument("--structure", choices=("auto", "paper", "px4"), default="auto",
+                   help="with FILE: the model to fit (auto: px4 for a PX4 vehicle, else Eq. 5) (default auto)")
     i.add_argument("--plant", choices=("point-mass", "rigid-body", "px4", "arducopter"), default="rigid-body",
                    help="the mock's plant to identify: the paper's point mass or rigid body, or the stock "
                         "PX4 v1.14 / ArduCopter 4.5 controller on its airframe (default rigid-body)")
@@ -204,6 +211,10 @@ def add_identify(sub):
 
 
 def _cmd_identify(args) -> int:
+    if args.file:
+        return _identify_file(args)
+    if args.out:
+        raise UserError("--out needs FILE (the in-process identification prints its lag only)")
     from .identify import identify_sim  # scipy's least squares and the mock's plant
 
     res = identify_sim(args.plant, args.step)
@@ -217,4 +228,37 @@ def _cmd_identify(args) -> int:
     zeta = [round(res[a]["zeta"], 3) for a in "xyz"]
     print("for the guard configuration ([vehicle]):")
     print(f"  lag_wn = {wn}\n  lag_zeta = {zeta}")
+    return 0
+
+
+def _identify_file(args) -> int:
+    import os
+
+    from .identify_log import IdentifyError, config_text, identify_file, unfit
+
+    if not os.path.isfile(args.file):
+        raise UserError(f"{args.file}: no such file")
+    try:
+        fits = identify_file(args.file, None if args.structure == "auto" else args.structure)
+    except IdentifyError as exc:
+        raise UserError(str(exc))
+    for f in fits:
+        print(f"sysid {f.sysid}: {f.seconds:.0f} s of flight under setpoints, {f.samples} samples "
+              f"({f.saturated} left out beyond the tilt limit), model {f.structure}")
+        for ax, a in f.axes.items():
+            lag = f"wn {a.wn:.2f} rad/s, zeta {a.zeta:.3f}" if a.wn > 0 else "no lag"
+            extra = "" if a.ki is None else f", ki {a.ki:.3g}, kd {a.kd:.3g}"
+            print(f"  {ax}: kp {a.kp:.3f}, kv {a.kv:.3f}{extra}, {lag}; residual RMS {a.rms:.3f} m/s^2, "
+                  f"explains {100 * a.explained:.1f} % of the acceleration")
+        print(f"  telemetry noise: sigma_p {f.sigma_p:.4f} m, sigma_v {f.sigma_v:.4f} m/s")
+        bad = unfit(f)
+        if bad:
+            print(f"  gains not usable ({bad}): fly steps and velocity commands, not only a steady path")
+    if args.out:
+        try:
+            with open(args.out, "w") as fh:
+                fh.write(config_text(fits[0]))
+        except OSError as exc:
+            raise UserError(f"cannot write {args.out}: {exc.strerror}")
+        print(f"wrote {args.out} (sysid {fits[0].sysid})")
     return 0
