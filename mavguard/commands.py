@@ -193,7 +193,7 @@ def add_identify(sub):
     i = sub.add_parser("identify", help="fit the vehicle model to a recorded flight, or identify the mock's lag",
                        description="With FILE (a tlog or an MCAP of a nominal flight with the GCS's setpoints): "
                                    "read it through the guard, fit Eq. 5's gains kp and kv and a second-order "
-                                   "response lag per axis (PX4: also the velocity loop's ki and kd) and the "
+                                   "response lag per axis (PX4: also the velocity loop's ki) and the "
                                    "telemetry's noise, print the fit's quality and, with --out, write a guard "
                                    "configuration with them. Without FILE: step the commanded acceleration of "
                                    "the mock's plant (--plant) and print its lag.")
@@ -201,6 +201,10 @@ def add_identify(sub):
     i.add_argument("--out", metavar="TOML", help="with FILE: write the fitted model as a guard configuration")
     i.add_argument("--structure", choices=("auto", "paper", "px4"), default="auto",
                    help="with FILE: the model to fit (auto: px4 for a PX4 vehicle, else Eq. 5) (default auto)")
+    i.add_argument("--kd", metavar="X,Y,Z", type=_three_floats,
+                   help="with FILE: the vehicle's velocity-loop D gains (PX4 MPC_XY_VEL_D_ACC, MPC_XY_VEL_D_ACC, "
+                        "MPC_Z_VEL_D_ACC; stock 0.2,0.2,0), taken as known; without them the fitted kv absorbs "
+                        "the D term (about kv / (1 + kd)), since a fit cannot tell it from the lag")
     i.add_argument("--plant", choices=("point-mass", "rigid-body", "px4", "arducopter"), default="rigid-body",
                    help="the mock's plant to identify: the paper's point mass or rigid body, or the stock "
                         "PX4 v1.14 / ArduCopter 4.5 controller on its airframe (default rigid-body)")
@@ -210,11 +214,23 @@ def add_identify(sub):
     return i
 
 
+def _three_floats(text: str) -> list:
+    import argparse
+
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or min(v) < 0:
+        raise argparse.ArgumentTypeError(f"expected three non-negative numbers X,Y,Z, got {text!r}")
+    return v
+
+
 def _cmd_identify(args) -> int:
     if args.file:
         return _identify_file(args)
-    if args.out:
-        raise UserError("--out needs FILE (the in-process identification prints its lag only)")
+    if args.out or args.kd:
+        raise UserError("--out and --kd need FILE (the in-process identification prints its lag only)")
     from .identify import identify_sim  # scipy's least squares and the mock's plant
 
     res = identify_sim(args.plant, args.step)
@@ -239,7 +255,7 @@ def _identify_file(args) -> int:
     if not os.path.isfile(args.file):
         raise UserError(f"{args.file}: no such file")
     try:
-        fits = identify_file(args.file, None if args.structure == "auto" else args.structure)
+        fits = identify_file(args.file, None if args.structure == "auto" else args.structure, kd=args.kd)
     except IdentifyError as exc:
         raise UserError(str(exc))
     for f in fits:
@@ -247,7 +263,7 @@ def _identify_file(args) -> int:
               f"({f.saturated} left out beyond the tilt limit), model {f.structure}")
         for ax, a in f.axes.items():
             lag = f"wn {a.wn:.2f} rad/s, zeta {a.zeta:.3f}" if a.wn > 0 else "no lag"
-            extra = "" if a.ki is None else f", ki {a.ki:.3g}, kd {a.kd:.3g}"
+            extra = ("" if a.ki is None else f", ki {a.ki:.3g}") + ("" if a.kd is None else f", kd {a.kd:.3g} (given)")
             print(f"  {ax}: kp {a.kp:.3f}, kv {a.kv:.3f}{extra}, {lag}; residual RMS {a.rms:.3f} m/s^2, "
                   f"explains {100 * a.explained:.1f} % of the acceleration")
         print(f"  telemetry noise: sigma_p {f.sigma_p:.4f} m, sigma_v {f.sigma_v:.4f} m/s")

@@ -10,10 +10,11 @@ The model fitted is the one the guard runs (docs/theory.md sections 1, 15):
                                                        setpoint's fields run that loop)
     a   = Lag(u),  Lag(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2)   (per axis)
 
-and, with ``structure="px4"``, PX4's velocity-loop terms (15.1) as further regressors:
-ki times the integral of the velocity error (two regressors, the integrals of the
-position and the velocity parts, plus a constant per segment for the integrator's
-unknown start) and -kd times the velocity's derivative low-passed at ``d_lp_hz``.
+and, with ``structure="px4"``, PX4's velocity-loop integral (15.1) as further
+regressors: ki times the integral of the velocity error (two regressors, the integrals
+of the position and the velocity parts, plus a constant per segment for the
+integrator's unknown start); the D term, -kd times the velocity's derivative
+low-passed at ``d_lp_hz``, with the vehicle's kd when given (``fit_log``).
 
 Lag is linear, so for a given (wn, zeta) the achieved acceleration is linear in the
 gains: a = kp Lag(E_p) + kv Lag(E_v) + Lag(a_sp) (+ ...).  The fit is a variable
@@ -156,7 +157,8 @@ def _integral(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     return out
 
 
-def _axis_data(log: CallLog, segs: list, i: int, structure: str, d_lp_hz: float, settle: float):
+def _axis_data(log: CallLog, segs: list, i: int, structure: str, d_lp_hz: float, settle: float,
+               kd: float = 0.0):
     """Per segment: times, the regressors (columns: E_p, E_v, a_sp, then PX4's) and the
     measured acceleration on axis i."""
     unit = ControlTerms(np.ones(3), np.ones(3))
@@ -171,8 +173,11 @@ def _axis_data(log: CallLog, segs: list, i: int, structure: str, d_lp_hz: float,
         cols = [Ep, Ev, a_sp[:, i]]
         if structure == "px4":
             on = kvm[:, i]
-            cols += [_integral(T, (Ep * on)[:, None])[:, 0], _integral(T, (Ev * on)[:, None])[:, 0], on,
-                     -_filtered_derivative(T, V[:, i:i + 1], d_lp_hz)[:, 0] * on]
+            cols += [_integral(T, (Ep * on)[:, None])[:, 0], _integral(T, (Ev * on)[:, None])[:, 0], on]
+        if kd:
+            # the D term with the vehicle's kd, a known part of the command: folded into
+            # the feed-forward column, whose coefficient is 1 (``_solve``)
+            cols[2] = cols[2] - kd * _filtered_derivative(T, V[:, i:i + 1], d_lp_hz)[:, 0] * kvm[:, i]
         U = np.stack(cols, axis=1)
         # the measured acceleration: the velocity's central difference, at the interior samples
         a = np.full(e - s, np.nan)
@@ -248,7 +253,7 @@ def fit_axis(data, structure: str, allow_no_lag: bool) -> AxisFit:
             wn, zeta, coef, rms, expl, n = 0.0, 0.7, c0, rms0, expl0, n0
     out = AxisFit(float(coef[0]), float(coef[1]), float(wn), float(zeta), rms, expl, n)
     if structure == "px4":
-        out.ki, out.kd = float(coef[3]), float(coef[4])  # the velocity part's integral, and D
+        out.ki = float(coef[3])  # the velocity part's integral
     return out
 
 
@@ -271,16 +276,23 @@ def _dilate(T: np.ndarray, mask: np.ndarray, seconds: float) -> np.ndarray:
 
 
 def fit_log(log: CallLog, structure: str = "paper", sysid: int = 1, d_lp_hz: float = 5.0, settle: float = 0.5,
-            max_gap: float = 0.2, max_tilt: float = math.radians(45.0)) -> Optional[VehicleFit]:
-    """The model fitted to one vehicle's engine calls (None: too little to fit)."""
+            max_gap: float = 0.2, max_tilt: float = math.radians(45.0), kd=None) -> Optional[VehicleFit]:
+    """The model fitted to one vehicle's engine calls (None: too little to fit).  ``kd``:
+    the velocity loop's D gains per axis when known (PX4 MPC_*_VEL_D_ACC): the D term
+    is then part of the command.  It is not fitted: its regressor is the velocity's own
+    filtered derivative, the measured acceleration itself a few ms earlier, so a fit
+    trades it against the lag and the gains (measured: kd -0.8, zeta 0.13 on the PX4
+    mock); left out, the gains absorb it (kv by about 1 / (1 + kd))."""
+    kd3 = [0.0, 0.0, 0.0] if kd is None else [float(k) for k in kd]
     segs = _segments(log, max_gap) if len(log) >= 50 else []
     if not segs:
         return None
     vf = VehicleFit(sysid, structure, samples=int(sum(e - s for s, e in segs)),
                     seconds=float(sum(log.t[e - 1] - log.t[s] for s, e in segs)))
-    data = [_axis_data(log, segs, i, structure, d_lp_hz, settle) for i in range(3)]
+    data = [_axis_data(log, segs, i, structure, d_lp_hz, settle, kd3[i]) for i in range(3)]
     for i, ax in enumerate(AXES):
         vf.axes[ax] = fit_axis(data[i], structure, allow_no_lag=True)
+        vf.axes[ax].kd = kd3[i] if kd is not None else None
     # where the vehicle could not follow the command (its tilt limit), the model does not
     # hold: those samples, and the lag's settling after them, leave the fit, which is
     # made again on the rest; the command is the fitted model's, so this repeats until
@@ -303,6 +315,7 @@ def fit_log(log: CallLog, structure: str = "paper", sysid: int = 1, d_lp_hz: flo
         vf.saturated += left
         for i, ax in enumerate(AXES):
             vf.axes[ax] = fit_axis(data[i], structure, allow_no_lag=True)
+            vf.axes[ax].kd = kd3[i] if kd is not None else None
     dp, dv = [], []
     for s, e in segs:
         d = second_differences(log.t[s:e], np.hstack([log.p[s:e], log.v[s:e]]))
@@ -350,7 +363,9 @@ def config_text(fit: VehicleFit) -> str:
     else:
         lines += [f"kp = {r([a.kp for a in ax])}", f"kv = {r([a.kv for a in ax])}"]
         if fit.structure == "px4":
-            lines += [f"ki = {r([max(a.ki, 0.0) for a in ax])}", f"kd = {r([max(a.kd, 0.0) for a in ax])}"]
+            lines += [f"ki = {r([max(a.ki, 0.0) for a in ax])}"]
+            if ax[0].kd is not None:
+                lines += [f"kd = {r([a.kd for a in ax])}"]
         lines += [f"lag_wn = {r([a.wn for a in ax])}", f"lag_zeta = {r([a.zeta for a in ax], 3)}"]
     lines += ["", "[telemetry]", f"sigma_p = {fit.sigma_p:.4g}", f"sigma_v = {fit.sigma_v:.4g}", ""]
     return "\n".join(lines)

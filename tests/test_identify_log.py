@@ -84,4 +84,17 @@ def test_the_command_reads_a_recording_and_writes_a_config_the_guard_loads(tmp_p
     assert main(["identify", str(tmp_path / "none.tlog")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert main(["identify", "--out", str(out)]) == 2
-    assert "--out needs FILE" in capsys.readouterr().err
+    assert "--out and --kd need FILE" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a long in-process flight (120 s of the PX4 mock at 500 Hz)
+def test_the_stock_px4s_gains_and_lag_are_recovered_with_its_d_gain_given():
+    # PX4 v1.14 defaults on the mock's x500: kp = MPC_XY_P MPC_XY_VEL_P_ACC = 1.71, kv = 1.8
+    # (z: 4, 4); the lag `mavguard identify --plant px4` steps out: 11.75 rad/s, zeta 0.857
+    f = fit_log(_nominal_calls("px4", 120.0), "px4", kd=[0.2, 0.2, 0.0])
+    for ax, kp, kv in (("x", 1.71, 1.8), ("y", 1.71, 1.8), ("z", 4.0, 4.0)):
+        a = f.axes[ax]
+        assert a.kp == pytest.approx(kp, rel=0.1) and a.kv == pytest.approx(kv, rel=0.1), (ax, a)
+    for ax in "xy":
+        assert f.axes[ax].wn == pytest.approx(11.75, rel=0.2), f.axes[ax]
+    assert "ki = [" in config_text(f) and "kd = [0.2, 0.2, 0]" in config_text(f)
