@@ -12,7 +12,8 @@ vehicle's value, then the built-in default.
 
     [vehicle]        kp, kv (Eq. 5), lag_wn, lag_zeta (identified response lag),
                      max_tilt_deg, az_min, az_max (what the vehicle can achieve),
-                     structure, ki, kd, vel_max, accel_max_xy, jerk_max_xy (the
+                     structure, ki, kd, vel_max, accel_max_xy, jerk_max_xy,
+                     accel_max_z, jerk_max_z (the
                      autopilot's controller beyond Eq. 5), att_p, acc_z_p, acc_z_i
                      (its inner loops' gains, raw), params (read them from the vehicle)
     [disturbance]    D (6x3) or its diagonal blocks D_p, D_v; lower, upper (Assumption 4)
@@ -83,6 +84,8 @@ class VehicleSection:
     vel_max: list = field(default_factory=lambda: [math.inf, math.inf, math.inf])  # horizontal, up, down [m/s]
     accel_max_xy: float = math.inf  # [m/s^2]
     jerk_max_xy: float = math.inf  # [m/s^3]
+    accel_max_z: float = math.inf  # [m/s^2] (ArduPilot WPNAV_ACCEL_Z)
+    jerk_max_z: float = math.inf  # [m/s^3] (ArduPilot PSC_JERK_Z)
     att_p: Optional[list] = None  # roll, pitch angle P [rad/s per rad], as the autopilot has them
     acc_z_p: Optional[float] = None  # ArduPilot's vertical acceleration loop (PSC_ACCZ_P, _I), raw
     acc_z_i: Optional[float] = None
@@ -446,7 +449,7 @@ class GuardConfig:
         v.vel_max = _vec(v.vel_max, 3, "vehicle.vel_max", allow_inf=True)
         if not min(v.vel_max) > 0:
             raise ConfigError("vehicle.vel_max must be positive (inf: no limit)")
-        for k in ("accel_max_xy", "jerk_max_xy"):
+        for k in ("accel_max_xy", "jerk_max_xy", "accel_max_z", "jerk_max_z"):
             val = getattr(v, k)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0:
                 raise ConfigError(f"vehicle.{k} must be a positive number (inf: no limit), got {val!r}")
@@ -525,7 +528,8 @@ class GuardConfig:
         return VehicleModel(kp=v.kp, kv=v.kv, D=self.D, dd_lower=d.lower, dd_upper=d.upper,
                             lag=ResponseLag(tuple(v.lag_wn), tuple(v.lag_zeta)),
                             structure=self.resolved_structure(), ki=v.ki, kd=v.kd, vel_max=v.vel_max,
-                            accel_max_xy=v.accel_max_xy, jerk_max_xy=v.jerk_max_xy)
+                            accel_max_xy=v.accel_max_xy, jerk_max_xy=v.jerk_max_xy,
+                            accel_max_z=v.accel_max_z, jerk_max_z=v.jerk_max_z)
 
     def vehicle_envelope(self) -> Optional[Envelope]:
         v = self.vehicle

@@ -93,7 +93,7 @@ _AP_PSC = ("ardupilot libraries/AC_AttitudeControl/AC_PosControl.cpp, AC_PosCont
            "(AP_SUBGROUPINFO _POSXY_ AC_P_2D, _VELXY_ AC_PID_2D, _POSZ_ AC_P_1D, _VELZ_ AC_PID_Basic, "
            "_ACCZ_ AC_PID; AP_GROUPINFO _JERK_XY in m/s/s/s)")
 _AP_WPNAV = ("ardupilot libraries/AC_WPNav/AC_WPNav.cpp, AC_WPNav::var_info (SPEED, SPEED_UP, SPEED_DN in "
-             "cm/s, ACCEL in cm/s/s); GUIDED applies them: ArduCopter mode_guided.cpp "
+             "cm/s, ACCEL, ACCEL_Z in cm/s/s); GUIDED applies them: ArduCopter mode_guided.cpp "
              "ModeGuided::pva_control_start (set_max_speed_accel_xy / _z from wp_nav)")
 _AP_ANGLE = "ardupilot ArduCopter/Parameters.cpp, GSCALAR(angle_max, \"ANGLE_MAX\") [centidegrees]"
 _AP_ATC = ("ardupilot libraries/AC_AttitudeControl/AC_AttitudeControl.cpp, AC_AttitudeControl::var_info "
@@ -113,11 +113,13 @@ ARDUPILOT = (
     ParamRow("PSC_ACCZ_P", "acc_z_p", "the vertical acceleration -> throttle loop's P, raw", _AP_PSC),
     ParamRow("PSC_ACCZ_I", "acc_z_i", "the vertical acceleration -> throttle loop's I, raw", _AP_PSC),
     ParamRow("PSC_JERK_XY", "jerk_max_xy", "jerk_max_xy [m/s^3] (already SI)", _AP_PSC),
+    ParamRow("PSC_JERK_Z", "jerk_max_z", "jerk_max_z [m/s^3] (already SI)", _AP_PSC),
     ParamRow("ANGLE_MAX", "max_tilt_deg", "max_tilt_deg = ANGLE_MAX / 100 [cdeg -> deg]", _AP_ANGLE),
     ParamRow("WPNAV_SPEED", "vel_max", "vel_max[0] = WPNAV_SPEED / 100 [cm/s -> m/s]", _AP_WPNAV),
     ParamRow("WPNAV_SPEED_UP", "vel_max", "vel_max[1] = WPNAV_SPEED_UP / 100", _AP_WPNAV),
     ParamRow("WPNAV_SPEED_DN", "vel_max", "vel_max[2] = WPNAV_SPEED_DN / 100", _AP_WPNAV),
     ParamRow("WPNAV_ACCEL", "accel_max_xy", "accel_max_xy = WPNAV_ACCEL / 100 [cm/s/s -> m/s^2]", _AP_WPNAV),
+    ParamRow("WPNAV_ACCEL_Z", "accel_max_z", "accel_max_z = WPNAV_ACCEL_Z / 100 [cm/s/s -> m/s^2]", _AP_WPNAV),
     ParamRow("ATC_ANG_RLL_P", "att_p", "att_p[0] (roll angle P), raw", _AP_ATC),
     ParamRow("ATC_ANG_PIT_P", "att_p", "att_p[1] (pitch angle P), raw", _AP_ATC),
     ParamRow("MOT_THST_HOVER", "az_min", "az_min = g (1 - 1 / MOT_THST_HOVER) (full throttle, NED)", _AP_MOT),
@@ -160,6 +162,8 @@ _DERIVE: dict[str, dict[str, tuple[tuple[str, ...], Callable[[dict], object]]]] 
                     lambda p: [p["WPNAV_SPEED"] / 100.0, p["WPNAV_SPEED_UP"] / 100.0, p["WPNAV_SPEED_DN"] / 100.0]),
         "accel_max_xy": (("WPNAV_ACCEL",), lambda p: p["WPNAV_ACCEL"] / 100.0),
         "jerk_max_xy": (("PSC_JERK_XY",), lambda p: p["PSC_JERK_XY"]),
+        "accel_max_z": (("WPNAV_ACCEL_Z",), lambda p: p["WPNAV_ACCEL_Z"] / 100.0),
+        "jerk_max_z": (("PSC_JERK_Z",), lambda p: p["PSC_JERK_Z"]),
         "max_tilt_deg": (("ANGLE_MAX",), lambda p: p["ANGLE_MAX"] / 100.0),
         "az_min": (("MOT_THST_HOVER",), lambda p: G * (1.0 - 1.0 / p["MOT_THST_HOVER"])),
         "att_p": (("ATC_ANG_RLL_P", "ATC_ANG_PIT_P"), lambda p: [p["ATC_ANG_RLL_P"], p["ATC_ANG_PIT_P"]]),

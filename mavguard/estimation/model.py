@@ -145,6 +145,8 @@ class VehicleModel:
     vel_max: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))  # (horizontal, up, down) [m/s]
     accel_max_xy: float = np.inf  # horizontal acceleration limit of the shaping (ArduPilot) [m/s^2]
     jerk_max_xy: float = np.inf  # horizontal jerk limit of the shaping (ArduPilot) [m/s^3]
+    accel_max_z: float = np.inf  # vertical acceleration limit of the shaping (ArduPilot WPNAV_ACCEL_Z) [m/s^2]
+    jerk_max_z: float = np.inf  # vertical jerk limit of the shaping (ArduPilot PSC_JERK_Z) [m/s^3]
 
     STRUCTURES = ("paper", "px4", "ardupilot")
 
