@@ -212,8 +212,10 @@ class LiveViewStage:
 
     def event(self, ev: dict) -> None:
         extra = {k: val for k, val in ev.items() if k not in ("event", "severity", "text", "t_vehicle")}
-        self._put("/guard/events", {"severity": ev["severity"], "kind": ev["event"], "text": ev["text"],
-                                    **extra, "t_vehicle": ev.get("t_vehicle")}, None)
+        doc = {"severity": ev["severity"], "kind": ev["event"], "text": ev["text"], **extra}
+        if ev.get("t_vehicle") is not None:  # as the MCAP: no vehicle time, no key
+            doc["t_vehicle"] = ev["t_vehicle"]
+        self._put("/guard/events", doc, None)
 
     # -- the stage's thread: serialise, hand to the SDK --------------------------------
     def _drain(self) -> None:

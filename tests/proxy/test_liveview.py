@@ -207,9 +207,9 @@ def test_a_foxglove_client_gets_the_channels_live_at_the_telemetry_rate(mavguard
     for topic, doc in got["docs"].items():
         assert REQUIRED[topic] <= set(doc), topic
         if topic != "/guard/status":
-            assert "sysid" in doc and "t_vehicle" in doc, topic
-            some = next(iter(recorded[topic].values()))
-            assert set(doc) == set(some), topic
+            assert "sysid" in doc, topic
+            same = [r for r in recorded[topic].values() if topic != "/guard/events" or r["text"] == doc["text"]]
+            assert same and set(doc) == set(same[0]), topic
     for topic, field in layout_paths():  # the layout plots fields the guard sends
         assert field is None or field in got["docs"][topic], (topic, field)
     states = recorded["/guard/state"]
