@@ -644,10 +644,11 @@ def main(argv=None) -> int:
     for name, r in results.items():
         lv = r.get("live_view")
         if lv:
-            got = lv["viewer_messages"] or {}
-            print(f"{name} live view: the viewer got {sum(got.values())} messages ({got.get('/guard/state', 0)} "
-                  f"state), the guard sent {lv['sent']}, dropped {lv['dropped']}, queue depth <= "
-                  f"{lv['max_queue_depth']}")
+            got = lv["viewer_messages"]
+            seen = ("the viewer's count was lost" if got is None else
+                    f"the viewer got {sum(got.values())} messages ({got.get('/guard/state', 0)} state)")
+            print(f"{name} live view: {seen}, the guard sent {lv['sent']}, dropped {lv['dropped']}, "
+                  f"queue depth <= {lv['max_queue_depth']}")
     if not args.no_estimator:
         cost = estimator_cost()
         results["estimator_us_per_sample"] = cost
