@@ -24,16 +24,15 @@ documents are counted and not serialised.  The counters are in every ``/guard/st
 from __future__ import annotations
 
 import json
-import math
 import threading
 from collections import deque
 from typing import Optional
 
-from mavguard.estimation.detector import FLAG_NAMES
+from mavguard.recording.jsonenc import dumps
 from mavguard.recording.schemas import SCHEMA_NAMES, SCHEMAS
 
 from .clock import us_of
-from .record import _setpoint_doc
+from . import channels
 
 __all__ = ["LiveViewStage", "LiveViewError", "TOPICS", "parse_address", "DEFAULT_HOST"]
 
@@ -65,41 +64,6 @@ def parse_address(text: str) -> tuple[str, int]:
     if not 0 <= p <= 65535:
         raise LiveViewError(f"--foxglove {text!r}: the port must be 0..65535")
     return host, p
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    tolist = getattr(obj, "tolist", None)
-    return _finite(tolist()) if tolist is not None else obj
-
-
-def _default(obj):
-    tolist = getattr(obj, "tolist", None)
-    if tolist is not None:
-        return tolist()
-    return str(obj)
-
-
-def dumps(doc: dict) -> bytes:
-    """The MCAP's JSON (``mcap_io._dumps``): compact, non-finite numbers as null."""
-    try:
-        text = json.dumps(doc, separators=(",", ":"), allow_nan=False, default=_default)
-    except ValueError:
-        text = json.dumps(_finite(doc), separators=(",", ":"), allow_nan=False, default=_default)
-    return text.encode()
-
-
-def _l(x):
-    """A vector as a list now (the engine may reuse its arrays), None as None."""
-    if x is None:
-        return None
-    tolist = getattr(x, "tolist", None)
-    return tolist() if tolist is not None else list(x)
 
 
 class LiveViewStage:
@@ -165,44 +129,23 @@ class LiveViewStage:
         return us_of(wall) * 1000
 
     def state(self, v, msg, wall: float) -> None:
-        att = v.attitude
-        t = msg.time_boot_ms / 1000.0
-        self._put("/guard/state", {
-            "sysid": v.sysid, "p": [msg.x, msg.y, msg.z], "v": [msg.vx, msg.vy, msg.vz],
-            "attitude": None if att is None else list(att.at(t)[:3]),
-            "telemetry_rate_hz": v.rate.rate(), "t_vehicle": t}, self._ns(wall))
-
-    def _setpoint(self, topic: str, v, msg, rewritten: bool, wall: float, **extra) -> None:
-        doc = _setpoint_doc(msg, rewritten)
-        doc["sysid"] = v.sysid
-        doc.update(extra)
-        doc["t_vehicle"] = v.clock.now(wall)
-        self._put(topic, doc, self._ns(wall))
+        doc, t = channels.state(v, msg)
+        self._put("/guard/state", channels.with_time(doc, t), self._ns(wall))
 
     def reference(self, v, sp, ref, wall: float) -> None:
-        self._setpoint("/guard/reference", v, sp.message(), False, wall, usable=ref is not None)
+        doc, t = channels.reference(v, sp, ref, wall)
+        self._put("/guard/reference", channels.with_time(doc, t), self._ns(wall))
 
     def forwarded(self, v, sp, wall: float) -> None:
-        self._setpoint("/guard/forwarded", v, sp.sent(), sp.new is not None, wall)
+        doc, t = channels.forwarded(v, sp, wall)
+        self._put("/guard/forwarded", channels.with_time(doc, t), self._ns(wall))
 
     def estimate(self, v, out, smp) -> None:
         now = self.guard.clock()
         t_ns = self._ns(now)
-        t = out.t
-        est = None if self.estimators is None else self.estimators.get(v.sysid)
-        F_hat = _l(out.F_hat)
-        self._put("/guard/flag", {"sysid": v.sysid, "flag": out.flag, "name": FLAG_NAMES[out.flag],
-                                  "compensated": out.compensated, "compensating": out.compensating,
-                                  "engine_mode": None if est is None else est.mode,
-                                  "fail_open": est is not None and est.fail_open is not None,
-                                  "t_vehicle": t}, t_ns)
-        self._put("/guard/estimate", {"sysid": v.sysid, "F_hat": F_hat, "u_c": _l(out.u_c),
-                                      "F_hat_norm": math.sqrt(sum(c * c for c in F_hat)),
-                                      "sample_age_ms": 1000.0 * (now - smp.wall), "t_vehicle": t}, t_ns)
-        self._put("/guard/residuals", {"sysid": v.sysid, "e_p": _l(out.e_p), "x_tilde": _l(out.x_tilde),
-                                       "r": out.r, "upper": _l(out.upper), "lower": _l(out.lower),
-                                       "sigma": _l(out.sigma), "restarted": out.restarted, "t_vehicle": t},
-                  t_ns)
+        docs, t = channels.estimate(v, out, smp, now, None if self.estimators is None else self.estimators.get(v.sysid))
+        for topic, doc in docs:
+            self._put(topic, channels.with_time(doc, t), t_ns)
 
     def status(self, doc: dict) -> None:
         # the counters ride in the status document itself (this stage runs before the record
@@ -211,11 +154,8 @@ class LiveViewStage:
         self._put("/guard/status", dict(doc), None)
 
     def event(self, ev: dict) -> None:
-        extra = {k: val for k, val in ev.items() if k not in ("event", "severity", "text", "t_vehicle")}
-        doc = {"severity": ev["severity"], "kind": ev["event"], "text": ev["text"], **extra}
-        if ev.get("t_vehicle") is not None:  # as the MCAP: no vehicle time, no key
-            doc["t_vehicle"] = ev["t_vehicle"]
-        self._put("/guard/events", doc, None)
+        doc, t = channels.event(ev)
+        self._put("/guard/events", channels.with_time(doc, t), None)
 
     # -- the stage's thread: serialise, hand to the SDK --------------------------------
     def _drain(self) -> None:

@@ -40,29 +40,15 @@ from __future__ import annotations
 import json
 from typing import Optional
 
-import numpy as np
-
-from mavguard.estimation.detector import FLAG_NAMES
 from mavguard.protocol.frames import Frame
-from mavguard.protocol.setpoint import setpoint_content
 
+from . import channels
 from .clock import us_of
 from .guard import GCS, _json_default, _nan_to_none
 
 __all__ = ["RecordStage", "LINK_FROM_VEHICLE", "LINK_ORIGINAL", "LINK_TO_GCS", "LINK_TO_VEHICLE"]
 
 LINK_FROM_VEHICLE, LINK_ORIGINAL, LINK_TO_GCS, LINK_TO_VEHICLE = 0, 1, 2, 3
-
-
-def _opt(x):
-    return None if x is None else [None if c is None else float(c) for c in x]
-
-
-def _setpoint_doc(sp, rewritten: bool) -> dict:
-    c = setpoint_content(sp)
-    return {"position": _opt(c.position), "velocity": _opt(c.velocity), "acceleration": _opt(c.acceleration),
-            "yaw": c.yaw, "yaw_rate": c.yaw_rate, "type_mask": c.type_mask, "frame": c.coordinate_frame,
-            "rewritten": rewritten, "is_force": c.is_force}
 
 
 class RecordStage:
@@ -129,46 +115,29 @@ class RecordStage:
 
     # -- decoded channels ------------------------------------------------------------------
     def _state(self, v, msg, wall: float) -> None:
-        if self.mcap is None:
-            return
-        att = v.attitude
-        self.mcap.record("/guard/state", {
-            "sysid": v.sysid, "p": [msg.x, msg.y, msg.z], "v": [msg.vx, msg.vy, msg.vz],
-            "attitude": None if att is None else list(att.at(msg.time_boot_ms / 1000.0)[:3]),
-            "telemetry_rate_hz": v.rate.rate()}, self._ns(wall), msg.time_boot_ms / 1000.0)
+        if self.mcap is not None:
+            doc, t = channels.state(v, msg)
+            self.mcap.record("/guard/state", doc, self._ns(wall), t)
 
     def _reference(self, v, sp, ref, wall: float) -> None:
         if self.mcap is not None:
-            doc = _setpoint_doc(sp.message(), False)
-            doc["sysid"] = v.sysid
-            doc["usable"] = ref is not None
-            self.mcap.record("/guard/reference", doc, self._ns(wall), v.clock.now(wall))
+            doc, t = channels.reference(v, sp, ref, wall)
+            self.mcap.record("/guard/reference", doc, self._ns(wall), t)
 
     def _forwarded(self, v, sp, wall: float) -> None:
         if self.mcap is not None:
-            doc = _setpoint_doc(sp.sent(), sp.new is not None)
-            doc["sysid"] = v.sysid
-            self.mcap.record("/guard/forwarded", doc, self._ns(wall), v.clock.now(wall))
+            doc, t = channels.forwarded(v, sp, wall)
+            self.mcap.record("/guard/forwarded", doc, self._ns(wall), t)
 
     def _estimate(self, v, out, smp) -> None:
         mc = self.mcap
         if mc is None:
             return
-        t_ns = self._ns(self.guard.clock())
-        t = out.t
-        est = None if self.estimators is None else self.estimators.get(v.sysid)
-        mc.record("/guard/flag", {"sysid": v.sysid, "flag": out.flag, "name": FLAG_NAMES[out.flag],
-                                  "compensated": out.compensated, "compensating": out.compensating,
-                                  "engine_mode": None if est is None else est.mode,
-                                  "fail_open": est is not None and est.fail_open is not None},
-                  t_ns, t)
-        mc.record("/guard/estimate", {"sysid": v.sysid, "F_hat": out.F_hat, "u_c": out.u_c,
-                                      "F_hat_norm": float(np.linalg.norm(out.F_hat)),
-                                      "sample_age_ms": 1000.0 * (self.guard.clock() - smp.wall)},
-                  t_ns, t)
-        mc.record("/guard/residuals", {"sysid": v.sysid, "e_p": out.e_p, "x_tilde": out.x_tilde, "r": out.r,
-                                       "upper": out.upper, "lower": out.lower, "sigma": out.sigma,
-                                       "restarted": out.restarted}, t_ns, t)
+        now = self.guard.clock()
+        t_ns = self._ns(now)
+        docs, t = channels.estimate(v, out, smp, now, None if self.estimators is None else self.estimators.get(v.sysid))
+        for topic, doc in docs:
+            mc.record(topic, doc, t_ns, t)
 
     def _status(self, doc: dict) -> None:
         if self.mcap is not None:
@@ -176,9 +145,8 @@ class RecordStage:
 
     def _event(self, ev: dict) -> None:
         if self.mcap is not None:
-            extra = {k: val for k, val in ev.items() if k not in ("event", "severity", "text", "t_vehicle")}
-            self.mcap.record("/guard/events", {"severity": ev["severity"], "kind": ev["event"],
-                                               "text": ev["text"], **extra}, None, ev.get("t_vehicle"))
+            doc, t = channels.event(ev)
+            self.mcap.record("/guard/events", doc, None, t)
             if ev["event"] == "model" and ev.get("model") is not None:
                 self.mcap.metadata("mavguard.model", {
                     "sysid": ev.get("sysid"), "t_vehicle": ev.get("t_vehicle"),

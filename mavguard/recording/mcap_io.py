@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import heapq
 import json
-import math
 import os
 import struct
 import time
@@ -50,6 +49,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from mavguard.protocol import Frame
 
 from ._signals import DeferredClose, signals_deferred
+from .jsonenc import dumps as _dumps
 from .errors import McapReadError
 from .schemas import (
     DEFAULT_DIALECT,
@@ -84,34 +84,6 @@ PathLike = Union[str, "os.PathLike[str]"]
 # --- JSON -----------------------------------------------------------------------
 
 
-def _default(obj: Any):
-    """json hook: numpy arrays and scalars (anything with tolist/item)."""
-    tolist = getattr(obj, "tolist", None)
-    if tolist is not None:
-        return tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def _finite(obj: Any):
-    """Copy of ``obj`` with NaN/inf replaced by None (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    tolist = getattr(obj, "tolist", None)
-    if tolist is not None:
-        return _finite(tolist())
-    return obj
-
-
-def _dumps(payload: Mapping) -> bytes:
-    try:
-        text = json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_default)
-    except ValueError:  # a non-finite number somewhere: the rare, slow path
-        text = json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False, default=_default)
-    return text.encode()
 
 
 # --- writing --------------------------------------------------------------------
