@@ -554,6 +554,7 @@ def spurious_response(config: EngineConfig, seconds: float = 4.0, channel: str =
     for i in range(3):
         eng = Engine(replace(config, compensation="none", model_error=ModelError(), envelope=None,
                              estimate_noise=False))
+        calls = []
         for k in range(warm + n + 1):
             q = k - warm  # the pulse's sample
             e = amp if q == 0 else 0.0
@@ -577,9 +578,10 @@ def spurious_response(config: EngineConfig, seconds: float = 4.0, channel: str =
                     att[1] = -math.atan(e / g)
                 elif i == 1:
                     att[0] = math.atan(e / g)
-            o = eng.step(k * dt, pos, vel, ref, tuple(att))
-            if q >= 0:
-                out[q, i] = o.F_hat / amp
+            calls.append((k * dt, pos, vel, ref, tuple(att)))
+        # the experiment through the batch path (the same equations as step, section 12)
+        F = eng.run_log(CallLog.from_calls(calls)).F_hat
+        out[:, i] = F[warm:] / amp
     return out
 
 
