@@ -101,6 +101,7 @@ def test_trajectory_starts_and_stops_at_rest():
 
 # --- the lockstep flight ----------------------------------------------------------------------
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_a_flight_is_deterministic():
     f = flight(5, 1, duration=40.0)
     r1, r2 = fly(f), fly(f)
@@ -112,6 +113,7 @@ def test_a_flight_is_deterministic():
     assert res["mock"]["setpoints"] >= res["gcs_setpoints"] and res["samples_estimated"] > 0
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_a_3_m_attack_is_flagged_and_rewritten_a_legit_hover_is_not():
     keep: dict = {}
     legit = fly(_hover_flight()).result

@@ -40,6 +40,7 @@ def _nominal_calls(plant_kind: str, seconds: float = 60.0, seed: int = 1):
     return CallLog.from_calls(calls)
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_the_point_mass_gains_are_recovered():
     f = fit_log(_nominal_calls("point-mass"))
     # the paper's kp 6, kv (8, 8, 15), no lag
@@ -49,6 +50,7 @@ def test_the_point_mass_gains_are_recovered():
         assert a.wn == 0.0, (ax, a)  # faster than 50 Hz telemetry resolves
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_the_rigid_bodys_gains_and_lag_are_recovered_horizontally():
     f = fit_log(_nominal_calls("rigid-body"))
     # kp 6, kv 8; the lag `mavguard identify --plant rigid-body` steps out: 15.17 / 0.648, 15.15 / 0.666

@@ -171,7 +171,8 @@ def _same(seq, fast):
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
-@pytest.mark.parametrize("seed", [1, 2])
+# the second seed in the full suite only: the quick loop stays under a minute
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_batch_path_equals_step(name, seed):
     cfg, compensation = _config(name)
     calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)))
@@ -239,7 +240,7 @@ def _noise_steps(k, n=3000):
     return [(0.02, 0.05), (0.05, 0.12), (0.01, 0.03)][min(2, 3 * k // n)]
 
 
-@pytest.mark.parametrize("name", ["rao-monitor-noise", "rao-ismsc-noise"])
+@pytest.mark.parametrize("name", [pytest.param("rao-monitor-noise", marks=pytest.mark.slow), "rao-ismsc-noise"])
 def test_batch_path_crosses_noise_updates(name):
     """A minute of noisy telemetry whose noise rises and falls: ~60 updates of the noise
     estimate, most inside the batch path's runs (the value in force held, section 14), a

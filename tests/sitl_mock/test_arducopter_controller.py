@@ -85,6 +85,7 @@ def test_hover_throttle_holds_the_mass_and_normalised_one_is_full_authority():
     assert AIRFRAME.mass == 3.0
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_hover_holds_altitude():
     pl = hovering()
     zs = []
@@ -94,6 +95,7 @@ def test_hover_holds_altitude():
     assert cmd.thrust_normalised == pytest.approx(PARAMS["MOT_THST_HOVER"][0], abs=1e-4)
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_wrong_hover_throttle_is_integrated_out():
     """MOT_THST_HOVER set 0.1 too high: the PSC_ACCZ I term takes the difference up."""
     pl = hovering(MOT_THST_HOVER=0.45)
@@ -149,6 +151,7 @@ def test_destination_speed_limited_to_wpnav_speed_set_by_param():
     assert math.dist(rec["pos"][-1], (4.0, 0.0, -5.0)) < 0.02
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_param_change_takes_effect_jerk_and_accel():
     pl = hovering(WPNAV_ACCEL=100.0, PSC_JERK_XY=2.0)
     fly(pl, 1.0)
@@ -201,6 +204,7 @@ def test_lean_angle_never_exceeds_angle_max(angle_max_cd, psc_angle_max):
     assert abs(pl.state.velocity[2]) < 0.05  # and holds its height while it does
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_velocity_command_is_tracked():
     pl = hovering()
     v_sp = (2.0, -1.0, -0.5)

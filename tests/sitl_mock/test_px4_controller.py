@@ -74,6 +74,7 @@ def test_hover_thrust_holds_altitude():
     assert pl.command.thrust == pytest.approx(AIRFRAME.mass * GRAVITY, rel=1e-12)
 
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_wrong_hover_thrust_is_taken_up_by_the_z_integrator():
     pl = hover_plant(MPC_THR_HOVER=0.4)  # the airframe needs 0.5
     pl.advance(3.0, DT)
@@ -87,6 +88,7 @@ def test_wrong_hover_thrust_is_taken_up_by_the_z_integrator():
 
 # -- position step: velocity and tilt limits ------------------------------------------------
 
+@pytest.mark.slow  # a long in-process flight: the full suite runs it, the quick loop stays under a minute
 def test_position_step_saturates_velocity_and_tilt_and_settles():
     # 10 m with MPC_XY_P 0.95 asks 9.5 m/s: MPC_XY_VEL_MAX 8 clips it, and the velocity
     # loop's 1.8 x 8 = 14.4 m/s^2 asks more tilt than MPC_TILTMAX_AIR's g tan(45) = 9.8.
