@@ -37,6 +37,7 @@ import numpy as np
 from .estimation.calllog import RESTART, CallLog
 from .estimation.model import ControlTerms
 from .estimation.noise import MEDIAN_ABS_NORMAL, second_differences
+from .estimation.velloop import filtered_derivative
 
 AXES = "xyz"
 GRAVITY = 9.80665
@@ -137,19 +138,6 @@ def _uniform(T: np.ndarray, *cols: np.ndarray) -> tuple:
     return (Tu, *out)
 
 
-def _filtered_derivative(T: np.ndarray, V: np.ndarray, d_lp_hz: float) -> np.ndarray:
-    """(15.2) on one segment: the velocity's derivative low-passed at d_lp_hz."""
-    tau = 1.0 / (2.0 * math.pi * d_lp_hz)
-    out = np.zeros_like(V)
-    y = np.zeros(V.shape[1])
-    for k in range(1, V.shape[0]):
-        h = T[k] - T[k - 1]
-        a = math.exp(-h / tau)
-        y = a * y + (1.0 - a) * (V[k] - V[k - 1]) / h
-        out[k] = y
-    return out
-
-
 def _integral(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     """The trapezoid's running integral of X's columns over T, from 0."""
     out = np.zeros_like(X)
@@ -177,7 +165,7 @@ def _axis_data(log: CallLog, segs: list, i: int, structure: str, d_lp_hz: float,
         if kd:
             # the D term with the vehicle's kd, a known part of the command: folded into
             # the feed-forward column, whose coefficient is 1 (``_solve``)
-            cols[2] = cols[2] - kd * _filtered_derivative(T, V[:, i:i + 1], d_lp_hz)[:, 0] * kvm[:, i]
+            cols[2] = cols[2] - kd * filtered_derivative(T, V[:, i:i + 1], d_lp_hz)[:, 0] * kvm[:, i]
         U = np.stack(cols, axis=1)
         # the measured acceleration: the velocity's central difference, at the interior samples
         a = np.full(e - s, np.nan)

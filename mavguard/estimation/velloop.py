@@ -173,7 +173,7 @@ class VelocityLoop:
         a = self.alpha(h)
         v = x[3:]
         # v'_f,k = a v'_f,k-1 + (1 - a) (v_k - v_k-1) / h   (15.2)
-        self.vd = a * self.vd + (1.0 - a) * (v - self._v) / h
+        self.vd = filtered_derivative_step(self.vd, a, self._v, v, h)
         e = self.error(x, terms)
         on = self.on(terms)
         # I_k = I_k-1 + ki h (e_k-1 + e_k) / 2   (15.3), held where the loop does not run
@@ -210,6 +210,23 @@ class VelocityLoop:
         self.I[2] = min(max(self.I[2], -GRAVITY), GRAVITY)
         self._e = e
         self.c = (self.I - self.kd * self.vd) * self.on_last
+
+
+def filtered_derivative_step(y, a: float, v_prev, v, h: float):
+    """(15.2): v'_f,k = a v'_f,k-1 + (1 - a) (v_k - v_k-1) / h, a = exp(-h / tau_d)."""
+    return a * y + (1.0 - a) * (v - v_prev) / h
+
+
+def filtered_derivative(T: np.ndarray, V: np.ndarray, d_lp_hz: float) -> np.ndarray:
+    """(15.2) over rows of samples (T: m, V: m x k) from rest: the velocity's derivative
+    low-passed at ``d_lp_hz`` at each sample (0 at the first)."""
+    tau = 1.0 / (2.0 * math.pi * d_lp_hz) if d_lp_hz > 0 else 0.0
+    out = np.zeros_like(V)
+    y = out[0]
+    for k in range(1, V.shape[0]):
+        h = T[k] - T[k - 1]
+        y = out[k] = filtered_derivative_step(y, math.exp(-h / tau) if tau > 0 else 0.0, V[k - 1], V[k], h)
+    return out
 
 
 def constrain_xy(v0x: float, v0y: float, v1x: float, v1y: float, vmax: float) -> tuple:
