@@ -37,6 +37,8 @@ signature does not verify (never re-sign a forgery); the engine raised.
 
 from __future__ import annotations
 
+from collections import deque
+
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
 from mavguard.protocol.errors import ProtocolError, RemoteProtocolError, SigningKeyRequired
@@ -63,7 +65,9 @@ class CompensateStage:
         self.guard = None
         self.errors = 0
         self.refreshes = 0
+        self._withheld: dict = {}  # sysid -> refreshes not sent: the GCS's stream had stopped
         self._last: dict = {}  # sysid -> (the GCS's last Setpoint, its reference)
+        self._stream: dict = {}  # sysid -> (vehicle time of the GCS's last setpoint, its last intervals)
         self._rewritten: dict = {}  # sysid -> setpoints rewritten
         self._refused: dict = {}  # sysid -> rewrites refused (signed, no key / bad signature)
 
@@ -73,6 +77,7 @@ class CompensateStage:
     def describe(self, v, doc: dict) -> None:
         doc["rewritten"] = self._rewritten.get(v.sysid, 0)
         doc["rewrite_refused"] = self._refused.get(v.sysid, 0)
+        doc["refresh_withheld"] = self._withheld.get(v.sysid, 0)
 
     def _refuse(self, v, reason: str) -> None:
         self._refused[v.sysid] = self._refused.get(v.sysid, 0) + 1
@@ -124,8 +129,32 @@ class CompensateStage:
         return new
 
     # -- the correction, delivered when it is computed ----------------------------------
+    # the GCS's stream: the refresh stands in for it between its setpoints, never after it
+    # stopped (docs/proxy.md, "The refresh"); its largest recent interval bounds the wait
+    STREAM_INTERVALS = 16
+
     def reference(self, v, sp, ref, wall: float) -> None:
         self._last[v.sysid] = (sp, ref)
+        if ref is None or v.ref_t is None:
+            return
+        prev = self._stream.get(v.sysid)
+        if prev is None or v.ref_t < prev[0]:  # the first, or the vehicle's clock went back
+            self._stream[v.sysid] = (v.ref_t, deque(maxlen=self.STREAM_INTERVALS))
+            return
+        prev[1].append(v.ref_t - prev[0])
+        self._stream[v.sysid] = (v.ref_t, prev[1])
+
+    def stream_alive(self, v, smp) -> bool:
+        """Is the GCS's setpoint stream alive at sample ``smp``?  Its last setpoint is no
+        older than the longest of its last ``STREAM_INTERVALS`` intervals (vehicle time):
+        the next one is not yet overdue.  A target the vehicle holds without a stream (an
+        ArduPilot goto: ``smp.ref_t`` is the sample's own time) is always alive."""
+        if smp.ref_t is not None and smp.ref_t == smp.t:
+            return True
+        st = self._stream.get(v.sysid)
+        if st is None or not st[1] or smp.ref_t is None:
+            return False  # no stream seen yet: nothing to stand in for
+        return smp.t - smp.ref_t <= max(st[1])
 
     def estimate(self, v, out, smp) -> None:
         """Send the GCS's last setpoint again, corrected with the u_c just computed.
@@ -144,6 +173,11 @@ class CompensateStage:
             return
         last = self._last.get(v.sysid)
         if last is None or last[1] is None or (last[0].signed and self.key is None):
+            return
+        if not self.stream_alive(v, smp):
+            # the GCS stopped: a refresh now would keep the vehicle's setpoint-loss
+            # failsafe (PX4 COM_OF_LOSS_T, ArduPilot GUID_TIMEOUT) from seeing it
+            self._withheld[v.sysid] = self._withheld.get(v.sysid, 0) + 1
             return
         gsp, ref = last
         sp = gsp.message()

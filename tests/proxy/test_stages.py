@@ -315,9 +315,45 @@ def test_refresh_sends_the_corrected_setpoint_when_it_is_computed():
     h.outbox()
     fly(h, 1.0, 1.1)
     sps = [m for d, m in h.decoded_outbox() if d == VEHICLE and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-    assert len(sps) == 5 and comp.refreshes == 5
+    # the first setpoint only starts the GCS's stream: from the second on, the stream is
+    # alive and each estimate's correction is refreshed
+    assert len(sps) == 4 and comp.refreshes == 4
     assert all((m.get_srcSystem(), m.get_srcComponent()) == (255, 191) for m in sps)
     assert sps[-1].afx == pytest.approx(1.0) and sps[-1].type_mask == 3072
+
+
+def _refreshes(h):
+    return [m for d, m in h.decoded_outbox() if d == VEHICLE and m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+
+def test_refresh_stops_when_the_gcs_stream_stops():
+    """The refresh stands in for the GCS's stream between its setpoints, never after it
+    stopped: otherwise the vehicle's setpoint-loss failsafe (PX4 COM_OF_LOSS_T) would
+    never see a GCS that is gone."""
+    h, comp, _ = make("compensate", schedule=[(1.0, 1, True)])
+    h.from_vehicle(heartbeat())
+    fly(h, 1.0, 2.0, sp_every=2)  # the GCS at 25 Hz, telemetry at 50 Hz
+    h.outbox()
+    sent_before = comp.refreshes
+    assert sent_before >= 45
+    fly(h, 2.0, 3.0, with_setpoint=False)  # the GCS is gone
+    after = _refreshes(h)
+    # the stream's intervals are 40 ms: at most the samples within 40 ms of its last setpoint
+    assert len(after) <= 2
+    assert comp._withheld[1] >= 48
+    fly(h, 3.0, 3.5, sp_every=2)  # back: refreshed again from its second setpoint on
+    assert len(_refreshes(h)) >= 20
+
+
+def test_refresh_keeps_a_target_the_vehicle_holds_without_a_stream():
+    """An ArduPilot goto (a position target, sent once): GUIDED holds it with no timeout
+    (mode_guided.cpp), so the guard's corrected target is refreshed while the attack lasts."""
+    h, comp, _ = make("compensate", schedule=[(1.0, 1, True)])
+    h.from_vehicle(heartbeat(custom_mode=4, autopilot=3))
+    h.from_gcs(setpoint(mask=3576, t=1.0))
+    h.outbox()
+    fly(h, 1.0, 2.0, with_setpoint=False)
+    assert len(_refreshes(h)) >= 45 and not comp._withheld.get(1)
 
 
 def test_monitor_mode_never_rewrites():
