@@ -17,6 +17,8 @@ detector's filters (``detector.Detector.filtered``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .linalg import Scalar, columns
@@ -28,12 +30,55 @@ def recur(X0: np.ndarray, phi: np.ndarray, C: np.ndarray) -> np.ndarray:
     states after each).  The only sequential part of the linear chain."""
     if C.ndim == 1:
         return phi @ X0 + C
-    out = np.empty_like(C)
-    X = X0
-    for k in range(C.shape[0]):
-        X = phi @ X + C[k]
-        out[k] = X
-    return out
+    m = C.shape[0]
+    if m < RECUR_BLOCKED_FROM:
+        out = np.empty_like(C)
+        X = X0
+        for k in range(m):
+            X = phi @ X + C[k]
+            out[k] = X
+        return out
+    return _recur_blocked(X0, phi, C)
+
+
+RECUR_BLOCKED_FROM = 128  # rows: below this the plain loop is as fast
+
+
+def _recur_blocked(X0: np.ndarray, phi: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``recur`` over m rows in blocks of B, as the detector's low-pass (theory section 12,
+    "Tolerance"): within block b (state S_b before it)
+        X_bB+i = phi^i S_b + Z_b,i,   Z_b,i = phi Z_b,i-1 + c_bB+i,  Z_b,0 = 0,
+    Z for all blocks at once (B products of rows), S_b+1 = X_bB+B one block after the
+    other (m / B products), then phi^i S_b for every block and i in one product: about
+    2 sqrt(m) Python steps instead of m.  The same sums, reassociated: a stable phi keeps
+    the difference at round-off (tests/estimation/test_equations.py)."""
+    m, n = C.shape
+    B = min(64, max(8, int(math.isqrt(m))))
+    nb = -(-m // B)
+    Cb = np.zeros((nb * B, n))
+    Cb[:m] = C
+    Cb = Cb.reshape(nb, B, n)
+    phiT = phi.T
+    Z = np.empty_like(Cb)
+    z = Cb[:, 0]
+    Z[:, 0] = z
+    for i in range(1, B):
+        z = z @ phiT + Cb[:, i]
+        Z[:, i] = z
+    pows = np.empty((n, B, n))  # (phi^1 .. phi^B)^T side by side: pows[:, i] = (phi^(i+1))^T
+    P = phiT
+    pows[:, 0] = P
+    for i in range(1, B):
+        P = P @ phiT
+        pows[:, i] = P
+    S = np.empty((nb, n))  # the state before each block
+    s = X0
+    for b in range(nb):
+        S[b] = s
+        s = s @ P + Z[b, B - 1]
+    # X_bB+i = S_b (phi^(i+1))^T + Z_b,i  (row i of block b, i from 0), all in one product
+    X = (S @ pows.reshape(n, B * n)).reshape(nb, B, n) + Z
+    return X.reshape(nb * B, n)[:m]
 
 
 def hold_input(w0: np.ndarray, w1: np.ndarray, g0T: np.ndarray, g1T: np.ndarray) -> np.ndarray:
