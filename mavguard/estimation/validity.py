@@ -124,12 +124,25 @@ def held(err: ModelError, dt: float, prev, x: np.ndarray, frozen: bool = False) 
         a = math.exp(-dt / err.memory) if err.memory > 0 else 0.0
         if x.ndim == 1:
             return np.minimum(np.maximum(x, a * prev), prev)
-        out = np.empty_like(x)
-        p = prev
-        for k in range(x.shape[0]):
-            p = np.minimum(np.maximum(x[k], a * p), p)
-            out[k] = p
-        return out
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(prev))):
+            out = np.empty_like(x)
+            p = prev
+            for k in range(x.shape[0]):
+                p = np.minimum(np.maximum(x[k], a * p), p)
+                out[k] = p
+            return out
+        # the same float64 operations, one column at a time on Python floats (five times
+        # faster than a row of numpy calls per sample): p = min(max(x, a p), p)
+        cols = []
+        for col, p in zip(x.T.tolist(), np.broadcast_to(prev, x.shape[1:]).tolist()):
+            run = []
+            for xv in col:
+                lo = a * p
+                v = xv if xv > lo else lo
+                p = v if v < p else p
+                run.append(p)
+            cols.append(run)
+        return np.array(cols).T.reshape(x.shape)
     if err.memory <= 0:
         return x
     c = dt / err.memory
