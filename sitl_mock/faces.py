@@ -210,11 +210,13 @@ class ArduPilotFace(Face):
         "brake": (17, "hold"),
     }
     # Stream groups (REQUEST_DATA_STREAM ids and SRx_ names) -> the messages the mock makes.
+    # ArduCopter/GCS_Mavlink.cpp STREAM_EXTENDED_STATUS_msgs carries MSG_POSITION_TARGET_GLOBAL_INT;
+    # POSITION_TARGET_LOCAL_NED is in no group: only a SET_MESSAGE_INTERVAL (or REQUEST_MESSAGE) gets it.
     GROUPS = {
         "RAW_SENS": (M.MAV_DATA_STREAM_RAW_SENSORS, ()),
         "EXT_STAT": (M.MAV_DATA_STREAM_EXTENDED_STATUS,
                      (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT,
-                      M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED)),
+                      M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT)),
         "RC_CHAN": (M.MAV_DATA_STREAM_RC_CHANNELS, ()),
         "RAW_CTRL": (M.MAV_DATA_STREAM_RAW_CONTROLLER, ()),
         "POSITION": (M.MAV_DATA_STREAM_POSITION,
