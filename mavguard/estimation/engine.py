@@ -133,8 +133,15 @@ class Engine:
     FAST_MIN, FAST_MAX = 8, 2048  # the batch path's runs (batch.py)
 
     def __init__(self, config: EngineConfig):
+        m = config.model
+        env = config.envelope
+        if m.structure == "px4" and env is not None and env.thrust == "vertical" and env.xy_margin is None:
+            # PX4's thrust saturation with its horizontal margin (PositionControl::_velocityControl;
+            # model.Envelope.xy_margin, docs/theory.md section 15)
+            from dataclasses import replace
+            config = replace(config, envelope=replace(env, xy_margin=m.thr_xy_margin))
         self.cfg = config
-        self.model = m = config.model
+        self.model = m
         g = config.gains
         # The reference implementations of the observers: they validate the gains
         # (Eq. 19, 21, Theorem 2, Theorem 3) and hold the models stacked below.
@@ -258,7 +265,10 @@ class Engine:
         # what must saturate (discounted, the model clipped a vehicle under a steady bias
         # attack that was not clipped)
         det = self.detector
-        e = self._excess = env.excess(u + (self.F_hat if (self.comp.on or det.evidence or det.attack) else self.F_ev))
+        net = u + (self.F_hat if (self.comp.on or det.evidence or det.attack) else self.F_ev)
+        e = self._excess = env.excess(net)
+        # the vertical thrust clamp alone, for PX4's vertical anti-windup (velloop.anti_windup)
+        self._clamp_z = net[2] - min(max(net[2], env.az_min), env.az_max)
         return u if e is None else u - e
 
     def forwarded(self, fwd: Reference, t: Optional[float] = None) -> None:
@@ -337,10 +347,10 @@ class Engine:
             # the command over the step, at both ends, for the setpoint in force
             w0 = self._w
             w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
-            self._excess = None
+            self._excess, self._clamp_z = None, 0.0
             u_fwd = self._expected(x, in_force_or(ft, rt), c)
             if loop is not None:
-                loop.anti_windup(dt, u_fwd, self._excess)
+                loop.anti_windup(dt, u_fwd, self._clamp_z)
             w = np.concatenate((x, u_fwd, u_0, _ONE))
             X = self.X = self.sys.advance(self.X, dt, w0, w, attitude)
         self.t = t

@@ -143,6 +143,10 @@ class VehicleModel:
     kd: np.ndarray = field(default_factory=lambda: np.zeros(3))  # velocity-loop derivative gain [1]
     kd_lp: float = 5.0  # the derivative's low-pass cutoff [Hz] (PX4 MPC_VELD_LP; velloop.py)
     vel_max: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))  # (horizontal, up, down) [m/s]
+    # PX4's horizontal thrust margin as a share of the maximum thrust, MPC_THR_XY_MARG /
+    # MPC_THR_MAX (PX4's defaults 0.3 / 1; not read from the vehicle yet, like kd_lp): the
+    # envelope's thrust saturation for the structure "px4" (Envelope.xy_margin)
+    thr_xy_margin: float = 0.3
     accel_max_xy: float = np.inf  # horizontal acceleration limit of the shaping (ArduPilot) [m/s^2]
     jerk_max_xy: float = np.inf  # horizontal jerk limit of the shaping (ArduPilot) [m/s^3]
     accel_max_z: float = np.inf  # vertical acceleration limit of the shaping (ArduPilot WPNAV_ACCEL_Z) [m/s^2]
@@ -160,6 +164,8 @@ class VehicleModel:
         self.vel_max = np.asarray(self.vel_max, dtype=float).reshape(3)
         if np.any(self.ki < 0) or np.any(self.kd < 0) or np.any(~(self.vel_max > 0)) or not self.kd_lp >= 0:
             raise ShapeError("ki and kd must be >= 0, vel_max > 0 and kd_lp >= 0")
+        if not 0.0 <= self.thr_xy_margin <= 1.0:
+            raise ShapeError("thr_xy_margin must be in [0, 1]")
         if np.any(self.kp <= 0) or np.any(self.kv <= 0):
             raise ShapeError("kp and kv must be positive (the paper's Kp = -diag(kp), Kv = -diag(kv))")
         self.D = as_matrix(self.D, (6, None), "D")
@@ -305,6 +311,14 @@ class Envelope:
     # projects the whole demand on the limited body axis (the paper's Eq. 2-3 vehicle,
     # f = F~ . R e3, which climbs when the tilt limit cuts).
     thrust: str = "vertical"
+    # PX4's thrust saturation after the tilt limit (PositionControl::_velocityControl,
+    # "Prioritize vertical control while keeping a horizontal margin" and "Saturate thrust
+    # in horizontal direction"): the collective thrust is at most MPC_THR_MAX, the vertical
+    # part gives way only down to what leaves min(|T_xy|, MPC_THR_XY_MARG) for the
+    # horizontal, and the horizontal gets what is left.  ``xy_margin`` is that margin as a
+    # share of the maximum thrust (MPC_THR_XY_MARG / MPC_THR_MAX); None: no such rule (the
+    # vertical clamp and the tilt limit alone, the paper's vehicle and ArduPilot).
+    xy_margin: Optional[float] = None
 
     def clip(self, a: np.ndarray, gravity: float = 9.80665) -> np.ndarray:
         """``a`` itself when the vehicle can follow it, else a clipped copy."""
@@ -325,6 +339,8 @@ class Envelope:
         lim = (gravity - azc) * self.tan_tilt
         h = xp.hypot(ax, ay)
         tilt = (h > lim) & (lim > 0)
+        if self.xy_margin is not None and self.thrust == "vertical" and math.isfinite(self.az_min):
+            return self._thrust_excess(xp, ax, ay, az, h, gravity)
         if xp is Scalar and not tilt and azc == az:
             return None
         s = xp.where(tilt, lim, 1.0) / xp.where(tilt, h, 1.0)  # lim / h where the limit cuts, else 1
@@ -342,6 +358,45 @@ class Envelope:
         # ends a run at any nonzero excess)
         return xp.stack([xp.where(tilt, ax + fn * nx, 0.0), xp.where(tilt, ay + fn * ny, 0.0),
                          xp.where(tilt, az - (gravity - fn * nz), az - azc)])
+
+    def _thrust_excess(self, xp, ax, ay, az, h, gravity: float):
+        """``excess`` with PX4's thrust vector and its saturation (``xy_margin``), in specific
+        force (thrust / mass, m/s^2: PX4's normalised thrust times g / MPC_THR_HOVER).  The
+        command ``net`` is what the vehicle produces of the demand a_sp unsaturated
+        ((15.4): a_h (g - a_z) / g, a_z), so the vertical f_z = g - a_z and the tilt's
+        tangent |a_sp,h| / g = h / f_z.  PositionControl::_accelerationControl limits the
+        tilt (ControlMath::limitTilt, tan(theta) <= tan(MPC_TILTMAX_AIR)) and makes the
+        collective f = max(f_z / cos(theta), F_min) along it, F_min = g - az_max (MPC_THR_MIN);
+        PositionControl::_velocityControl then, with F = g - az_min (MPC_THR_MAX) and the
+        margin M = xy_margin F,
+
+            f_z <- min(f cos(theta), sqrt(F^2 - min(f sin(theta), M)^2))   (vertical first)
+            f_h <- min(f sin(theta), sqrt(max(F^2 - f_z^2, 0)))             (what is left)
+
+        (NED: a_z = g - f_z; the horizontal goes along a_sp,h, which is ``net``'s horizontal
+        direction, reversed where a_z > g: (15.4) scales it by f_z / g)."""
+        F, Fmin = gravity - self.az_min, gravity - self.az_max
+        M = self.xy_margin * F
+        fz = gravity - az
+        afz = xp.maximum(fz, -fz)
+        some = afz > 1e-12
+        t = xp.where(some, xp.minimum(h / xp.where(some, afz, 1.0), self.tan_tilt), 0.0)
+        sec = xp.sqrt(1.0 + t * t)
+        f = xp.maximum(xp.maximum(fz, 0.0) * sec, Fmin)  # the collective, at least MPC_THR_MIN
+        fz1 = f / sec
+        hl = fz1 * t
+        m = xp.minimum(hl, M)
+        fz2 = xp.minimum(fz1, xp.sqrt(F * F - m * m))
+        hl2 = xp.minimum(hl, xp.sqrt(xp.maximum(F * F - fz2 * fz2, 0.0)))
+        az2 = gravity - fz2
+        if xp is Scalar:
+            if hl2 == h and az2 == az and fz >= 0.0:
+                return None
+            s = hl2 / h if h > 0.0 else 1.0
+        else:
+            s = xp.where(h > 0.0, hl2 / xp.where(h > 0.0, h, 1.0), 1.0)
+        s = xp.where(fz < 0.0, -s, s)
+        return xp.stack([ax - ax * s, ay - ay * s, az - az2])
 
     @property
     def tan_tilt(self) -> float:

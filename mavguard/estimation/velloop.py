@@ -185,23 +185,26 @@ class VelocityLoop:
         self.c = (I - self.kd * self.vd) * on
         return self.c
 
-    def anti_windup(self, h: float, produced: np.ndarray, s: Optional[np.ndarray]) -> None:
+    def anti_windup(self, h: float, produced: np.ndarray, s_z: float) -> None:
         """PX4's anti-windup on the integration of the step just made, for the command in
         force: the demand (``executed``'s last input) and the acceleration the vehicle
-        produces of it (``produced``: (15.4), less what the envelope clips, ``s``).
-        Horizontally the tracking anti-windup e_xy -= (2 / kv) (a_sp,xy - a_prod,xy)
-        where the produced acceleration falls short (|a_sp,xy| > |a_prod,xy|,
-        ``acc_limited_xy``); vertically the error is dropped where it would drive the
-        thrust further into its limit (PositionControl::_velocityControl).  Taken from
-        the next step on: the command of this sample used I before the correction, as
-        PX4's does."""
+        produces of it (``produced``: (15.4), less what the envelope clips, its thrust
+        saturation included).  Horizontally the tracking anti-windup
+        e_xy -= (2 / kv) (a_sp,xy - a_prod,xy) where the produced acceleration falls short
+        (|a_sp,xy| > |a_prod,xy|, ``acc_limited_xy``); vertically the error is dropped where
+        it would drive the thrust further into its limit, which PX4 tests on the thrust
+        _accelerationControl made, before the horizontal margin takes its share
+        (PositionControl::_velocityControl: thr_z >= -MPC_THR_MIN or <= -MPC_THR_MAX, i.e.
+        the demand beyond the vertical clamp [az_min, az_max]; ``s_z``: the demand less
+        its clamp).  Taken from the next step on: the command of this sample used I before
+        the correction, as PX4's does."""
         if h <= 0:
             return
         d = self.demand
         e = self._e.copy()
         if d[0] * d[0] + d[1] * d[1] > produced[0] * produced[0] + produced[1] * produced[1]:
             e[:2] = e[:2] - (2.0 / self.kv[:2]) * (d[:2] - produced[:2])
-        if s is not None and ((s[2] > 0.0 and e[2] >= 0.0) or (s[2] < 0.0 and e[2] <= 0.0)):
+        if (s_z > 0.0 and e[2] >= 0.0) or (s_z < 0.0 and e[2] <= 0.0):
             e[2] = 0.0
         if (e == self._e).all():
             return
