@@ -111,18 +111,8 @@ def evaluate(*, flights: int, duration: float = 60.0, seed: int = 0, vehicle: st
     jobs = [(seed, i, duration, vehicle, autopilot, noise, mode, config, gains, plant) + ((True,) if record else ())
             for i in range(flights)]
     prog = _Progress(flights, vehicle, progress)
-    out: list = []
-    if workers > 1 and flights > 1:
-        import multiprocessing as mp
-
-        with mp.get_context("fork").Pool(min(workers, flights)) as pool:
-            for res in pool.imap_unordered(_one, jobs):
-                out.append(res)
-                prog.step()
-    else:
-        for job in jobs:
-            out.append(_one(job))
-            prog.step()
+    # the same pool as the attack suite and fleet replay (dask when installed)
+    out = pool_map(_one, jobs, workers, prog)
     out.sort(key=lambda r: r[0])
     records = [o[1] for o in out]
     walls = [o[2] for o in out]
