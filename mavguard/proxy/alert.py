@@ -32,7 +32,7 @@ from mavguard.protocol.build import statustext_messages
 from .detect import Estimators
 from .guard import GCS
 
-__all__ = ["AlertStage", "flag_text", "flag_severity"]
+__all__ = ["AlertStage", "flag_text", "flag_severity", "echo_text"]
 
 BURST = 3
 
@@ -54,6 +54,16 @@ def flag_text(flag: int, compensated: bool, f_norm: Optional[float]) -> str:
     if flag == 2:
         return "mavguard: disturbance (AUD)"
     return "mavguard: ATTACK and disturbance" + ("" if not compensated else ", comp.") + f
+
+
+def echo_text(mismatch: bool, excess: Optional[float], field: Optional[str] = None) -> str:
+    """The echo stage's reason (proxy/echo.py, docs/echo.md): the vehicle reports flying a
+    setpoint the guard never sent (CRITICAL), or its echoes match again (NOTICE)."""
+    if not mismatch:
+        return "mavguard: echo matches the setpoints sent again"
+    what = "" if field is None else f" {field}"
+    by = "" if excess is None else f" by {excess:.3g}"
+    return f"mavguard: SETPOINT CHANGED ON THE LINK: vehicle echo{what} differs{by}"
 
 
 class _Bucket:

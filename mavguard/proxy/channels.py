@@ -17,7 +17,7 @@ import numpy as np
 from mavguard.estimation.detector import FLAG_NAMES
 from mavguard.protocol.setpoint import setpoint_content
 
-__all__ = ["state", "reference", "forwarded", "estimate", "event", "setpoint_doc"]
+__all__ = ["state", "reference", "forwarded", "estimate", "event", "echo", "setpoint_doc"]
 
 
 def _l(x):
@@ -77,6 +77,22 @@ def estimate(v, out, smp, now: float, est) -> tuple:
              ("/guard/residuals", {"sysid": v.sysid, "e_p": _l(out.e_p), "x_tilde": _l(out.x_tilde), "r": out.r,
                                    "upper": _l(out.upper), "lower": _l(out.lower), "sigma": _l(out.sigma),
                                    "restarted": out.restarted})], out.t)
+
+
+def _finite(x):
+    return x if x is not None and x == x and x not in (float("inf"), float("-inf")) else None
+
+
+def echo(v, msg, verdict, evidence: bool) -> tuple:
+    """/guard/echo: one POSITION_TARGET_LOCAL_NED and the echo stage's verdict on it
+    (proxy/echo.py): separate evidence from the estimator's /guard/flag."""
+    m = msg.type_mask
+    return ({"sysid": v.sysid, "status": verdict.status, "reason": verdict.reason, "evidence": evidence,
+             "excess": _finite(verdict.excess), "field": verdict.field, "candidates": verdict.candidates,
+             "matched_t": verdict.matched_t, "delay_s": verdict.delay, "type_mask": m,
+             "position": None if m & 0x007 else [msg.x, msg.y, msg.z],
+             "velocity": None if m & 0x038 else [msg.vx, msg.vy, msg.vz],
+             "acceleration": None if m & 0x1C0 else [msg.afx, msg.afy, msg.afz]}, verdict.t)
 
 
 def event(ev: dict) -> tuple:

@@ -96,6 +96,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="component id of the guard (to the GCS it speaks as this component of the vehicle)")
     p.add_argument("--no-rate-requests", action="store_true",
                    help="do not ask the vehicle for telemetry rates (only check and warn)")
+    p.add_argument("--echo-rate", type=float, default=10.0, metavar="HZ",
+                   help="ask the vehicle for POSITION_TARGET_LOCAL_NED at HZ and compare each echo with the "
+                        "setpoints sent (docs/echo.md); 0: off (default 10)")
+    p.add_argument("--echo-window", type=float, default=0.1, metavar="S",
+                   help="bound on the guard-vehicle round trip in vehicle seconds: the echo's matching window "
+                        "(default 0.1)")
     p.add_argument("--max-behind", type=float, default=0.1, metavar="S",
                    help="fail-open when the telemetry samples are older than S vehicle seconds when "
                         "the estimator gets to them and stay so while it works for S vehicle seconds "
@@ -247,6 +253,14 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     telemetry = TelemetryStage(cfg.telemetry.rate, cfg.telemetry.use_attitude, not args.no_rate_requests)
     stages = [DetectStage(estimators), compensate, telemetry,
               params, alert, sig.stage, policy, StatusStage(estimators, args.status_interval)]
+    echo = None
+    echo_rate = getattr(args, "echo_rate", 0.0) or 0.0
+    if echo_rate < 0 or not getattr(args, "echo_window", 0.1) > 0:
+        raise UserError("--echo-rate must be >= 0 and --echo-window positive")
+    if echo_rate > 0:  # the vehicle's echo as evidence (proxy/echo.py)
+        from .echo import EchoStage
+        echo = EchoStage(echo_rate, args.echo_window, request=not args.no_rate_requests, recorder=record)
+        stages.insert(3, echo)
     if live is not None:  # before the record stage: /guard/status carries its counters
         stages.append(live)
     if record is not None:
@@ -260,6 +274,8 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     if not args.no_rate_requests:  # a GCS's rate requests never lower the guard's streams (rates.py)
         from .rates import RateLink, RateMerger
         gcs = RateLink(gcs, RateMerger(telemetry).admit)
+        if echo is not None:
+            gcs = RateLink(gcs, RateMerger(echo).admit)
     # the loop rewrites through the envelope's clip: the guard's own setpoints stay inside it
     fwd = Forwarder(gcs, vehicle, guard, policy.compensation(compensate), pipeline=args.pipeline,
                     recording=recording,
@@ -267,7 +283,8 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
     info = {"mode": args.mode, "compensation": comp_mode if args.mode == "compensate" else "none",
             "delivery": cfg.compensation.delivery, "config": cfg.source, "gains": args.gains,
             "telemetry_rate": cfg.telemetry.rate, "latency": cfg.compensation.latency,
-            "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg)}
+            "estimator": cfg.estimator.kind, "pipeline": args.pipeline, "model": config_model(cfg),
+            "echo_rate": echo_rate}
     if live is not None:
         info["foxglove"] = live.url
     info.update(sig.info())

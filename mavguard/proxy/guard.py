@@ -24,6 +24,7 @@ which the loop received the datagram):
     reference(v, sp, ref, wall)              a GCS setpoint (``Setpoint``) to this vehicle, its reference
     forwarded(v, sp, wall)                   ... and what the vehicle was sent in its place (``sp.sent()``)
     guard_setpoint(v, msg, wall)             a setpoint the guard sent itself (a correction refresh)
+    echo(v, msg, wall)                       POSITION_TARGET_LOCAL_NED from the vehicle's autopilot
     raw(direction, datagram)                 every datagram (only while recording)
     guard_frame(direction, data, t_ns)       a frame the guard originated (only while recording)
     event(ev)                                an alert / warning / state change (dict)
@@ -53,7 +54,8 @@ from mavguard.protocol.build import encode_message
 from mavguard.protocol.errors import ProtocolError
 from mavguard.protocol.frames import Frame
 from mavguard.protocol.globalpos import GLOBAL_DECODERS, GlobalPositionInt, GpsGlobalOrigin, HomePosition, decode_global
-from mavguard.protocol.messages import Attitude, CommandAck, Heartbeat, LocalPositionNed, ParamValue, decode
+from mavguard.protocol.messages import (Attitude, CommandAck, Heartbeat, LocalPositionNed, ParamValue,
+                                       PositionTargetLocalNed, decode)
 from mavguard.protocol.signing import Signer, Verdict, Verifier
 
 from .autopilot import AUTOPILOT_INVALID, MAV_TYPE_GCS, SetpointContext, reference_holds
@@ -63,7 +65,8 @@ from .events import GcsDatagram, GuardSetpoint, Telemetry, VehicleDatagram
 from .geodesy import VehicleGeo
 from .vehicle import AttitudeSample, VehicleState
 
-__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST", "GUARD_INTEREST"]
+__all__ = ["GCS", "VEHICLE", "Guard", "GuardOptions", "Sample", "HOOKS", "VEHICLE_INTEREST", "GUARD_INTEREST",
+           "ECHO_IDS"]
 
 # directions
 GCS = 0
@@ -78,8 +81,11 @@ MSG_PARAM_VALUE = ParamValue.MSG_ID
 GEO_IDS = frozenset((GlobalPositionInt.MSG_ID, GpsGlobalOrigin.MSG_ID, HomePosition.MSG_ID))
 #: message ids from the vehicle that the stages need even without recording
 VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
-#: ... and what the live guard also reads: the anchors (a replay does not read global setpoints yet)
-GUARD_INTEREST = VEHICLE_INTEREST | GEO_IDS
+#: the vehicle's echo of the target it flies (``echo.EchoStage``)
+ECHO_IDS = frozenset((PositionTargetLocalNed.MSG_ID,))
+#: ... and what the live guard also reads: the anchors (a replay does not read global setpoints
+#: yet) and the echo
+GUARD_INTEREST = VEHICLE_INTEREST | GEO_IDS | ECHO_IDS
 # Commands after whose acceptance the vehicle may no longer track setpoints (it lands,
 # returns, takes off, changes mode, starts a mission, disarms): the estimator pauses until
 # the next HEARTBEAT shows the mode, instead of reading up to 1 s of a landing as an attack.
@@ -89,7 +95,7 @@ MODE_COMMANDS = {11: "SET_MODE", 20: "NAV_RETURN_TO_LAUNCH", 21: "NAV_LAND", 22:
 MAV_RESULT_ACCEPTED, MAV_RESULT_IN_PROGRESS = 0, 5
 
 HOOKS = ("vehicle_created", "heartbeat", "command_ack", "param_value", "reboot", "state", "sample", "estimate", "reference",
-         "forwarded", "guard_setpoint", "raw", "guard_frame", "event", "status", "describe", "tick", "done")
+         "forwarded", "guard_setpoint", "echo", "raw", "guard_frame", "event", "status", "describe", "tick", "done")
 
 MAX_VEHICLES = 32
 
@@ -577,6 +583,9 @@ class Guard:
                 continue
             if mid in GEO_IDS:
                 self._geo_message(v, mid, msg)
+                continue
+            if mid in ECHO_IDS:
+                self.dispatch("echo", v, msg, wall)
                 continue
             t = msg.time_boot_ms / 1000.0
             if mid == MSG_ATTITUDE:

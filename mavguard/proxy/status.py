@@ -35,6 +35,17 @@ def _model_part(model: Optional[dict]) -> str:
     return f" | model {(model.get('structure') or {}).get('value')}{gains}"
 
 
+def _echo_part(echo: Optional[dict]) -> str:
+    """`` | echo MISMATCH``: the vehicle's echo is separate evidence (proxy/echo.py), said apart
+    from the flag; `` | echo ok 12/12`` otherwise (matched / judged)."""
+    if not echo:
+        return ""
+    if echo.get("evidence"):
+        return " | echo MISMATCH"
+    judged = echo.get("matched", 0) + echo.get("mismatched", 0)
+    return f" | echo ok {echo.get('matched', 0)}/{judged}"
+
+
 class StatusStage:
     def __init__(self, estimators, interval: float, write: Optional[Callable[[str], None]] = None):
         self.estimators = estimators  # detect.Estimators
@@ -79,7 +90,8 @@ class StatusStage:
             rate = s["telemetry_rate_hz"]
             cost = s.get("step_cost_us")
             parts.append(f"{head} | {state}{fpart} | telemetry {'-' if rate is None else f'{rate:.1f}'} Hz"
-                         f" | estimator {'-' if cost is None else cost['mean']} us" + _model_part(s.get("model")))
+                         f" | estimator {'-' if cost is None else cost['mean']} us" + _echo_part(s.get("echo"))
+                         + _model_part(s.get("model")))
         frames = (f"frames gcs>veh {link.get('frames_gcs_to_vehicle', 0)} veh>gcs "
                   f"{link.get('frames_vehicle_to_gcs', 0)} rewritten {link.get('setpoints_rewritten', 0)}")
         line = "mavguard: " + (" || ".join(parts) if parts else "no vehicle yet") + " | " + frames

@@ -209,6 +209,27 @@ _SCHEMAS = {
         },
         ["severity", "text"],
     ),
+    "/guard/echo": _obj(
+        "mavguard.Echo",
+        "The vehicle's echo of the setpoint it flies (POSITION_TARGET_LOCAL_NED) against what the "
+        "guard sent (docs/echo.md): model-free evidence, separate from /guard/flag.",
+        {
+            "status": {"type": "string", "enum": ["match", "mismatch", "skipped"]},
+            "reason": {"type": "string", "description": "why it was not judged (skipped)"},
+            "evidence": {"type": "boolean", "description": "the echo evidence of tampering is standing"},
+            "excess": {"type": ["number", "null"],
+                       "description": "mismatch: beyond the field's resolution [SI] (null: the type_mask)"},
+            "field": {"type": ["string", "null"], "description": "the field that did not match"},
+            "candidates": _INT,
+            "matched_t": {"type": ["number", "null"], "description": "the matched setpoint's send time [s]"},
+            "delay_s": {"type": ["number", "null"], "description": "echo stamp minus matched send time [s]"},
+            "type_mask": _INT,
+            "position": _vec(3, "echoed position [m], NED", nullable=True),
+            "velocity": _vec(3, "echoed velocity [m/s], NED", nullable=True),
+            "acceleration": _vec(3, "echoed acceleration [m/s^2], NED", nullable=True),
+        },
+        ["status", "evidence", "excess", "candidates"],
+    ),
     "/guard/garbage": _obj(
         "mavguard.Garbage",
         "Bytes that were not part of a MAVLink frame, forwarded unchanged.",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import random
+import struct
 
 import numpy as np
 import pytest
@@ -51,9 +52,18 @@ def _payloads(rng: random.Random) -> dict:
         "/guard/status": {"frames_gcs_to_vehicle": 10, "frames_vehicle_to_gcs": 200,
                           "telemetry_rate_hz": 49.5, "estimator_cost_us": 85.0, "fail_open_events": 0},
         "/guard/events": {"severity": 4, "kind": "alert", "text": "attack detected"},
+        "/guard/echo": {"status": "mismatch", "reason": "", "evidence": True, "excess": 0.25, "field": "position",
+                        "candidates": 3, "matched_t": None, "delay_s": None, "type_mask": 0x0DF8,
+                        "position": v(3), "velocity": None, "acceleration": None},
         "/guard/garbage": {"direction": "gcs_to_vehicle", "reason": "no start marker", "length": 2,
                            "hex": "0102"},
     }
+
+
+# the topics of the random flights: every channel but /guard/echo, which came later and is
+# round-tripped on its own (``test_echo_channel_round_trip``): adding it to the draw would move
+# every file's bytes, and the truncation tests cut these files at fixed fractions
+_FLIGHT_TOPICS = sorted(t for t in SCHEMAS if t != "/guard/echo")
 
 
 def _json(obj):
@@ -74,7 +84,7 @@ def _flight(path, seed: int, n: int, **kw):
             assert seq is not None
             frames.append((t, direction, raw, msg))
             if i % 7 == 0:
-                topic = rng.choice(sorted(SCHEMAS))
+                topic = rng.choice(_FLIGHT_TOPICS)
                 payload = _payloads(rng)[topic]
                 rec.record(topic, payload, t + 1, vehicle_time_s=i * 0.02)
                 records.append((topic, t + 1, {**_json(payload), "t_vehicle": i * 0.02}))
@@ -93,6 +103,14 @@ def test_round_trip_frames_and_records(tmp_path):
     only = list(iter_mcap_records(path, topics=["/guard/state"]))
     assert only == [r for r in records if r[0] == "/guard/state"]
     assert list(iter_mcap_records(path, topics="/guard/state")) == only
+
+
+def test_echo_channel_round_trip(tmp_path):
+    path = tmp_path / "e.mcap"
+    payload = _payloads(random.Random(5))["/guard/echo"]
+    with McapRecorder(path) as rec:
+        rec.record("/guard/echo", payload, T0_NS, vehicle_time_s=1.5)
+    assert list(iter_mcap_records(path)) == [("/guard/echo", T0_NS, {**_json(payload), "t_vehicle": 1.5})]
 
 
 def test_log_time_order_across_overlapping_chunks(tmp_path):
@@ -340,7 +358,9 @@ def test_truncated_files_yield_a_prefix_and_say_where(tmp_path):
 
 def test_the_mcap_librarys_readers_on_a_truncated_file(tmp_path):
     """Documents the library: the non-seeking reader reads up to the cut, then raises
-    EndOfFile; the seeking reader (what make_reader gives for a file) needs the footer."""
+    EndOfFile (or, when the cut falls inside a chunk's fixed header, ``struct.error`` from
+    ``ReadDataStream.read4``: which one depends on where the half of the file falls); the
+    seeking reader (what make_reader gives for a file) needs the footer."""
     path = tmp_path / "a.mcap"
     frames, records = _flight(path, 11, 1200, chunk_size=4096)
     data = path.read_bytes()
@@ -350,7 +370,7 @@ def test_the_mcap_librarys_readers_on_a_truncated_file(tmp_path):
     n_ours = sum(1 for _ in ours)
     n_lib = 0
     with open(broken, "rb") as f:
-        with pytest.raises(EndOfFile):
+        with pytest.raises((EndOfFile, struct.error)):
             for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
                 n_lib += 1
     assert n_lib == n_ours > 0
