@@ -112,7 +112,7 @@ class Verdict:
     excess: Optional[float] = None  # of the best candidate: beyond the tolerance [SI]
     field: Optional[str] = None  # which field it was in
     matched_t: Optional[float] = None  # the matching candidate's send time (vehicle s)
-    delay: Optional[float] = None  # t_e - matched_t
+    delay: Optional[float] = None  # t_e - matched_t (the newest candidate that explains the echo)
 
 
 def tolerance(x: float, e: float, rel: float) -> float:
@@ -297,7 +297,7 @@ def match(echo, history, autopilot: Optional[int], window: float, period: float,
     if any(c.relative for c in cands):
         return Verdict(t_e, "skipped", "relative frame", len(cands))
     best_ex, best_field, compared = None, None, False
-    for c in cands:
+    for c in reversed(cands):  # the newest first: a match reports the shortest delay that explains it
         # tau: from its arrival (t_f .. t_f + window) to the controller's run (t_e - period .. t_e + 1 ms)
         tau = (max(0.0, t_e - period - c.t - window), max(0.0, t_e + STAMP + slack - c.t))
         exp = expected_ranges(c, autopilot, tau)
