@@ -8,7 +8,8 @@
 
 Modules:
 
-- ``links``:      the URL table (udpin / udp / udpout) and the UDP transports
+- ``links``:      the URL table (udpin / udp / udpout / tcpin / tcp / serial), ``open_link``
+- ``transport``, ``udp``, ``streamlink``, ``tcp``, ``serialport``: the transports
 - ``loop``:       the forwarding loop (``Forwarder``) and where the stages run (thread / inline)
 - ``events``:     the typed events (datagrams, setpoints decoded and interpreted once)
 - ``guard``:      the event stream: decoding, per-vehicle state, hook dispatch, outbox
@@ -28,8 +29,10 @@ def __getattr__(name: str):
     # or the guard alone (a replay) does not open the socket modules
     if name in ("Guard", "GuardOptions"):
         from . import guard as mod
-    elif name in ("LinkError", "open_link", "parse_url"):
+    elif name in ("open_link", "parse_url"):
         from . import links as mod
+    elif name == "LinkError":
+        from . import transport as mod
     elif name in ("Forwarder", "StopFlag"):
         from . import loop as mod
     else:

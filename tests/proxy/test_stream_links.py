@@ -18,7 +18,10 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as M
 
 from mavguard.protocol.frames import frames
-from mavguard.proxy.links import LinkError, SerialLink, TcpIn, is_local, open_link
+from mavguard.proxy.links import is_local, open_link
+from mavguard.proxy.serialport import SerialLink
+from mavguard.proxy.tcp import TcpIn
+from mavguard.proxy.transport import LinkError
 from sitl_mock.testing import MavClient, wait_until
 
 pytestmark = pytest.mark.slow
