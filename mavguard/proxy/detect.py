@@ -44,7 +44,7 @@ class Estimator:
 
     __slots__ = ("engine", "mode", "active", "started_t", "pause_reason", "out", "fail_open",
                  "healthy_since", "behind_since", "disabled_until", "errors", "error_times", "steps",
-                 "step_cost")
+                 "step_cost", "paused_samples")
 
     def __init__(self, engine, mode: str):
         self.engine = engine
@@ -60,6 +60,7 @@ class Estimator:
         self.errors = 0
         self.error_times: list = []
         self.steps = 0
+        self.paused_samples = 0  # samples handed over while paused (steps + these + errors: every sample)
         self.step_cost: deque = deque(maxlen=2000)
 
     @property
@@ -159,7 +160,7 @@ class Estimators:
         if old is not None:  # a replacement after an error keeps the vehicle's history
             est.fail_open, est.healthy_since = old.fail_open, old.healthy_since
             est.disabled_until, est.errors, est.error_times = old.disabled_until, old.errors, old.error_times
-            est.steps, est.step_cost = old.steps, old.step_cost
+            est.steps, est.step_cost, est.paused_samples = old.steps, old.step_cost, old.paused_samples
         self.by_sysid[sysid] = est
         return est
 
@@ -209,7 +210,8 @@ class DetectStage:
             "engine_mode": est.mode, "flag": None if out is None else out.flag,
             "compensated": None if out is None else out.compensated,
             "F_hat": None if out is None else [round(float(x), 6) for x in out.F_hat],
-            "steps": est.steps, "restarts": getattr(est.engine, "restarts", 0), "errors": est.errors,
+            "steps": est.steps, "samples_paused": est.paused_samples,
+            "restarts": getattr(est.engine, "restarts", 0), "errors": est.errors,
             "fail_open": est.fail_open, "paused": None if est.active else est.pause_reason,
             "step_cost_us": None if not cost else {
                 "mean": round(1e6 * sum(cost) / len(cost), 1),
@@ -271,6 +273,7 @@ class DetectStage:
             # the vehicle still flies the setpoint in force: its velocity loop integrates on
             est.engine.coast(smp.t, smp.p, smp.v)
         if reason is not None:
+            est.paused_samples += 1
             self._pause(v, est, reason)
             return
         if not est.active:

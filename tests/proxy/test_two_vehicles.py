@@ -3,7 +3,7 @@
     GCS (FleetGcs, sysid 255) --> mavguard proxy --compensate --> mux --+--> vehicle 1
                                                                         +--> attacker --> vehicle 2
 
-One guard endpoint towards the vehicles; the multiplexer (``multi_support``) hands each
+One guard endpoint towards the vehicles; the multiplexer (``mavguard.testing_fleet``) hands each
 frame from the guard to the vehicle of its target_system and everything from the
 vehicles to the guard.  Both vehicles (PX4 face, the paper's rigid body, sysids 1 and 2)
 fly the paper's circle (vehicle 1 one metre further north); the attacker on vehicle 2's
@@ -29,7 +29,7 @@ from sitl_mock.scenario import load_scenario
 from sitl_mock.testing import start_attacker, start_vehicle
 
 from .helpers import Harness, heartbeat, lpn
-from .multi_support import FleetGcs, Router, read_capture, start_mux
+from mavguard.testing_fleet import FleetGcs, Router, read_capture, start_mux
 
 SPEED = 3.0
 END = 12.0  # paper s: the bias from 5 s acts alone (paper-bias's disturbance starts at 15 s)

@@ -8,11 +8,14 @@
   frames all go to one leg is passed as it is); every datagram from a leg goes to the
   guard as it is.  It writes each SET_POSITION_TARGET_LOCAL_NED it hands to a leg
   (leg, bytes in hex) to ``--capture``, so a test compares them with what the GCS sent.
-  Run as ``python -m tests.proxy.multi_support mux ...``: one JSON ready line with its
+  Run as ``python -m mavguard.testing_fleet mux ...``: one JSON ready line with its
   ports, one stopped line with its counters (``start_mux``).
 * ``FleetGcs``: a scripted ground station over one socket that flies several vehicles
   at once, each on its own clock (time_boot_ms of its telemetry), each setpoint with
   the vehicle's target_system, and keeps the bytes of every setpoint it sent.
+* ``scale_flight``: N mock vehicles behind one guard (GCS -> guard -> mux -> vehicles),
+  flown together, with the guard's CPU and every vehicle's samples and estimator steps
+  (``bench/scale.py``, ``tests/proxy/test_scale.py``).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import select
 import signal
 import socket
@@ -186,7 +190,7 @@ class MuxProcess(SitlProcess):
 
 def start_mux(guard_port: int, sysids: Sequence[int], capture: Optional[Path] = None,
               duration: float = 300.0) -> MuxProcess:
-    argv = [sys.executable, "-m", "tests.proxy.multi_support", "mux", "--guard-port", str(guard_port),
+    argv = [sys.executable, "-m", "mavguard.testing_fleet", "mux", "--guard-port", str(guard_port),
             "--sysids", ",".join(str(s) for s in sysids), "--duration", repr(float(duration))]
     if capture is not None:
         argv += ["--capture", str(capture)]
@@ -338,6 +342,110 @@ class FleetGcs:
 
     def __exit__(self, *exc):
         self.close()
+
+
+# --------------------------------------------------------------------------------------
+# many vehicles behind one guard
+# --------------------------------------------------------------------------------------
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (Linux /proc)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class _Cpu:
+    """The guard's CPU from the first GCS setpoint on: sampled when the flight starts and ends."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.start = self.end = None
+
+    def mark_start(self) -> None:
+        self.start = (time.monotonic(), _cpu_seconds(self.pid))
+
+    def mark_end(self) -> None:
+        self.end = (time.monotonic(), _cpu_seconds(self.pid))
+
+
+def scale_flight(n: int, seconds: float, *, mode: str = "monitor", spacing: float = 2.0,
+                 progress: Optional[Callable[[str], None]] = None) -> dict:
+    """Fly ``n`` mock PX4 vehicles (the paper's rigid body, sysids 1..n, 50 Hz telemetry)
+    behind one guard for ``seconds`` of offboard flight on the paper's circle, vehicle i
+    ``spacing`` m north of vehicle i - 1, no attacker.  Returns the guard's CPU share of
+    one core over the flight, and per vehicle the samples the guard took, its estimator's
+    steps, the samples it did not estimate while it ran (``missed``), its cost per step
+    and the flags raised (each one a false alarm), plus the mux's counters."""
+    from mavguard.gcs import LeadIn
+    from mavguard.testing import DEFAULT_RAMP, default_t0, start_guard
+    from sitl_mock.scenario import load_scenario
+    from sitl_mock.testing import start_vehicle
+
+    say = progress or (lambda _msg: None)
+    speed = 1.0
+    t0 = default_t0(speed)
+    lead = LeadIn(load_scenario("paper-bias").trajectory, t0, DEFAULT_RAMP)
+    sysids = list(range(1, n + 1))
+
+    def trajectory(s):
+        dx = spacing * (s - 1)
+
+        def at(t):
+            p, v, a = lead.at(t)
+            return (p[0] + dx, p[1], p[2]), v, a
+        return at
+
+    procs: dict = {}
+    final: dict = {}
+    cpu = None
+    fleet = None
+    try:
+        procs["guard"] = guard = start_guard("udpin:127.0.0.1:0", mode=mode, duration=seconds + 120.0)
+        procs["mux"] = mux = start_mux(guard.vehicle_port, sysids, duration=seconds + 120.0)
+        for s in sysids:
+            procs[f"vehicle{s}"] = start_vehicle(
+                "px4", speed=speed, link=f"udpout:127.0.0.1:{mux.leg_port(s)}", plant="paper", airborne=True,
+                initial_position=(lead.start_position[0] + spacing * (s - 1), *lead.start_position[1:]),
+                duration=t0 + seconds + 60.0, extra_args=["--sysid", str(s)])
+        say(f"{n} vehicles, the mux and the guard (pid {guard.pid}) are up; flying {seconds:g} s")
+        cpu = _Cpu(guard.pid)
+        cpu.mark_start()
+        with FleetGcs(guard.client_url, speed_hint=speed) as gcs:
+            fleet = gcs.fly({s: (trajectory(s), t0 + seconds) for s in sysids}, timeout=seconds + 60.0)
+        cpu.mark_end()
+    finally:
+        for name in [f"vehicle{s}" for s in sysids] + ["mux", "guard"]:
+            if name in procs:
+                final[name] = procs[name].stop()
+    g = final.get("guard") or {}
+    veh = g.get("vehicles", {})
+    flags = g.get("flags", [])
+    out: dict = {}
+    costs, p99s = [], []
+    for s in sysids:
+        d = veh.get(str(s), {})
+        cost = d.get("step_cost_us") or {}
+        steps, samples = d.get("steps", 0), d.get("samples", 0)
+        paused = d.get("samples_paused", 0)
+        # every sample reaches the estimator: stepped, or handed over while it paused (no
+        # GCS setpoint yet, not in OFFBOARD ...); what is neither was missed
+        out[s] = {"samples": samples, "steps": steps, "paused": paused, "missed": samples - steps - paused,
+                  "rate_hz": d.get("telemetry_rate_hz") or 0.0,
+                  "cost_mean_us": cost.get("mean", 0.0), "cost_p99_us": cost.get("p99", 0.0),
+                  "flags": sum(1 for f in flags if f.get("sysid") == s and f.get("flag") != 0),
+                  "fail_open": d.get("fail_open"),
+                  "gcs_samples": len(fleet[s].log.samples) if fleet is not None else 0}
+        if cost:
+            costs.append(cost["mean"])
+            p99s.append(cost["p99"])
+    wall = cpu.end[0] - cpu.start[0]
+    used = cpu.end[1] - cpu.start[1]
+    return {"vehicles": out, "mux": (final.get("mux") or {}).get("counters", {}),
+            "guard": {"cpu_s": used, "wall_s": wall, "cpu_share": used / wall if wall > 0 else 0.0,
+                      **{k: (g.get("guard") or {}).get(k) for k in ("stage_errors", "entries_dropped",
+                                                                     "fail_open_events", "longest_loop_gap_ms")}},
+            "cost_mean_us": sum(costs) / len(costs) if costs else 0.0, "cost_p99_us": max(p99s, default=0.0)}
 
 
 def main(argv: Optional[list] = None) -> int:
