@@ -19,8 +19,11 @@ from mavguard.proxy.alert import AlertStage
 from mavguard.proxy.envelope import ClippingCompensation, SetpointEnvelope, local_ned_fields
 from mavguard.proxy.filters import FILTER_KEYS, FilterSet
 from mavguard.proxy.guard import GCS, VEHICLE
-from mavguard.proxy.policy import (SAFETY_CRITICAL, GcsPolicy, Ledger, PeerTrust, PolicyLink, PolicyStage,
-                                   VehiclePolicy, install)
+from mavguard.proxy.critical import SAFETY_CRITICAL
+from mavguard.proxy.gates import GcsPolicy, Ledger, VehiclePolicy
+from mavguard.proxy.peers import PeerTrust
+from mavguard.proxy.policy import PolicyLink, install
+from mavguard.proxy.policystage import PolicyStage
 
 from .helpers import Clock, Harness, heartbeat, lpn, pack
 
