@@ -5,7 +5,7 @@ without the fault.
     scripted GCS -> guard -> fault relay -> mock PX4 vehicle (the paper's rigid body)
 
 Each flight is the paper's circle at ``--speed 1``, no attack, no AUD (every attack or AUD
-flag is a false alarm), the guard compensating.  The faults (``mavguard.testing_faults``):
+flag is a false alarm), the guard compensating.  The faults (``mavguard.faults``):
 (a) 20 % loss, 20 % reordering (5-40 ms) and 20 % duplication of the telemetry between
 vehicle and guard; (b) a vehicle reboot (the mock stopped and started again where it was,
 its clock from 0, the GCS taking OFFBOARD again); (c) the GCS restarted on a new port;
@@ -30,7 +30,9 @@ import numpy as np
 import pytest
 
 from mavguard.recording import iter_mcap_records
-from mavguard.testing_faults import FaultGcs, check_recordings, mission_samples, start_fault_stack
+from mavguard.faults.gcs import FaultGcs, mission_samples
+from mavguard.faults.recordings import check_recordings
+from mavguard.faults.stack import start_fault_stack
 
 pytestmark = pytest.mark.slow
 

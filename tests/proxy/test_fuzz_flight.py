@@ -3,7 +3,7 @@ seeded subset of ``python bench/fuzz.py`` (10^6 datagrams a side) with the same 
 
     scripted GCS -> relay -> guard -> relay -> mock PX4 vehicle
 
-Each relay sends the fuzz (``mavguard.testing_faults.fuzz_datagrams``: random bytes,
+Each relay sends the fuzz (``mavguard.faults.fuzz.fuzz_datagrams``: random bytes,
 mutated, truncated and re-headed frames, frames signed with a wrong key, well-formed
 frames of foreign systems with NaN / inf / 1e38 values, several frames in one datagram,
 64 KB datagrams) from its own socket, the guard's trusted peer on that side, so every
