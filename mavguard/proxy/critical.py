@@ -83,4 +83,3 @@ def frame_detail(frame: Frame) -> str:
     except (struct.error, ValueError, IndexError):
         pass
     return name
-

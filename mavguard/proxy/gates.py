@@ -265,4 +265,3 @@ class VehiclePolicy(_Side):
     def describe(self) -> dict:
         return {**self.trust.describe(), "vehicle_sysid": self.sysid or None,
                 "filters": None if self.filters is None else self.filters.describe("In")}
-

@@ -94,4 +94,3 @@ class PeerTrust:
                 "address_rule": None if self.pattern is None else
                 (self.pattern[0] if self.pattern[1] is None else peer_name(self.pattern)),
                 "retrust_after": self.retrust_after}
-

@@ -127,7 +127,6 @@ class PolicyLink:
         return self.inner.counters()
 
 
-
 def install(cfg, gcs, vehicle, clock: Callable[[], float] = clock_now):
     """The policy from ``cfg`` ([link], [envelope], [filter]) around the two transports:
     (gcs link, vehicle link, stage, info for the ready line).  The stage's
@@ -176,4 +175,3 @@ def _single_peer(t) -> Optional[Address]:
 
 def _match(pattern: tuple, addr) -> bool:
     return addr[0] == pattern[0] and (pattern[1] is None or addr[1] == pattern[1])
-

@@ -227,4 +227,3 @@ class PolicyStage:
 _KIND = {"untrusted_peer": "link_drop", "untrusted_source": "link_drop", "envelope": "setpoint_rejected",
          "rate_limit": "rate_limited", "filter": "filtered", "untrusted_vehicle_peer": "vehicle_peer_dropped",
          "vehicle_sysid": "link_drop"}
-

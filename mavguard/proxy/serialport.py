@@ -49,4 +49,3 @@ class SerialLink(ReconnectingStream):
         except ValueError as exc:  # pyserial: a baud rate the port does not take
             raise OSError(errno.EINVAL, str(exc)) from None
         return port.fileno(), port, (self.endpoint.host, self.endpoint.port)
-

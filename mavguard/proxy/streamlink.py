@@ -302,4 +302,3 @@ class ReconnectingStream(StreamTransport):
         c = super().counters()
         c["last_error"] = self.last_error
         return c
-

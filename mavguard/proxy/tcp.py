@@ -88,4 +88,3 @@ class TcpOut(ReconnectingStream):
         s.setblocking(False)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         return s.fileno(), s, self._peer
-

@@ -114,4 +114,3 @@ class Transport(ABC):
         return {"rx_datagrams": self.rx_datagrams, "rx_bytes": self.rx_bytes,
                 "tx_datagrams": self.tx_datagrams, "tx_bytes": self.tx_bytes,
                 "tx_errors": self.tx_errors, "rx_foreign": self.rx_foreign}
-

@@ -197,4 +197,3 @@ class UdpOut(Transport):
             self.tx_bytes += len(data)
         except OSError:
             self.tx_errors += 1
-
