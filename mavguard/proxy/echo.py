@@ -79,11 +79,13 @@ F32_EPS = 2.0 ** -24
 #: ArduCopter's main loop period (400 Hz, ``copter.scheduler`` SCHED_LOOP_RATE): the guided
 #: target moves on once per loop; the float rounding of its velocity accumulates per loop
 ARDUPILOT_LOOP = 0.0025
-#: the conversion of a global setpoint to local NED (docs/proxy.md, "The conversion and its
-#: error"): the origin's quantisation when it is reconstructed, <= 0.56 cm north, 0.38 cm east
-#: at 47 deg; the altitude to ArduPilot's cm (the guard truncates as the autopilot does) 1 mm
-GLOBAL_HORIZONTAL = 0.006
-GLOBAL_VERTICAL = 0.011
+#: a global setpoint's local position as the guard computes it against the vehicle's own
+#: (docs/proxy.md, "The conversion and its error"; docs/echo.md): the origin's quantisation
+#: when the guard reconstructs it (half of 1e-7 deg, <= 0.56 cm), a rewritten lat / lon rounded
+#: to 1e-7 deg (<= 0.56 cm), float32 at 5 km (0.3 mm); vertically the origin's 1 mm and a
+#: rewritten altitude aimed at the middle of ArduPilot's cm (<= 0.5 cm)
+GLOBAL_HORIZONTAL = 0.0056 + 0.0056 + 0.0003
+GLOBAL_VERTICAL = 0.001 + 0.005 + 0.0001
 #: time_boot_ms is truncated: the echo was made up to 1 ms after its stamp
 STAMP = 0.001
 

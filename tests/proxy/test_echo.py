@@ -107,8 +107,9 @@ def test_not_judged_without_a_setpoint_before_the_window_or_with_an_unknown_targ
 
 def test_global_setpoints_get_the_conversions_bound():
     h = [Candidate(0.9, ref((100.0, 50.0, -20.0)), is_global=True)]
-    assert match(echo(1.0, (100.004, 49.996, -20.009)), h, PX4, 0.1, 0.0).status == "match"
-    assert match(echo(1.0, (100.008, 50.0, -20.0)), h, PX4, 0.1, 0.0).status == "mismatch"
+    assert match(echo(1.0, (100.011, 49.989, -20.006)), h, PX4, 0.1, 0.0).status == "match"
+    assert match(echo(1.0, (100.012, 50.0, -20.0)), h, PX4, 0.1, 0.0).status == "mismatch"
+    assert match(echo(1.0, (100.0, 50.0, -20.007)), h, PX4, 0.1, 0.0).status == "mismatch"
     local = [Candidate(0.9, ref((100.0, 50.0, -20.0)))]
     assert match(echo(1.0, (100.004, 50.0, -20.0)), local, PX4, 0.1, 0.0).status == "mismatch"
 
