@@ -2,7 +2,7 @@
 
 ``SetpointEnvelope`` holds the ``[envelope]`` configuration (``config.EnvelopeSection``)
 and judges one setpoint frame (``check``): None when it is inside, else ``Violation``
-(the field, its value, the limit, a one-line text).  The link gate (``policy.py``)
+(the field, its value, the limit, a one-line text).  The link gate (``gates.py``)
 drops a GCS setpoint that is outside, so the vehicle keeps the last good one; the
 guard keeps that one as its reference too (it never sees the dropped frame).
 
