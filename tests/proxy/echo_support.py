@@ -17,6 +17,8 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 from mavguard.proxy.echo import EchoStage
 from mavguard.proxy.events import gcs_datagram, vehicle_datagram
 from mavguard.proxy.guard import VEHICLE, Guard, GuardOptions
+from mavguard.proxy.telemetry import TelemetryStage
+from sitl_mock.location import ardupilot_offset
 from sitl_mock.vehicle import STEP_US, Vehicle, VehicleConfig
 
 MASK_PVA = 3072  # position + velocity + acceleration, yaw ignored (the scripted GCS's)
@@ -51,7 +53,8 @@ class Lockstep:
 
     def __init__(self, autopilot: str = "px4", plant: Optional[str] = None, *, up_steps: int = 2,
                  down_steps: int = 2, rate: float = 10.0, window: float = 0.1,
-                 tamper: Optional[Callable] = None, mask: int = MASK_PVA, trajectory=circle):
+                 tamper: Optional[Callable] = None, mask: int = MASK_PVA, trajectory=circle,
+                 global_frame: Optional[int] = None):
         mode = "offboard" if autopilot == "px4" else "guided"
         self.vehicle = Vehicle(VehicleConfig(autopilot=autopilot, plant=plant, airborne=True,
                                              initial_position=(2.0, 0.0, -5.0), initial_mode=mode))
@@ -59,7 +62,11 @@ class Lockstep:
         self.lines: list = []
         self.echo = EchoStage(rate, window)
         self.collected = Events()
-        self.guard = Guard(GuardOptions(), [self.echo, self.collected], log=self.lines.append, clock=self.clock)
+        stages = [self.echo, self.collected]
+        self.global_frame = global_frame
+        if global_frame is not None:  # the anchors (GPS_GLOBAL_ORIGIN, HOME_POSITION) come on request
+            stages.append(TelemetryStage(50.0))
+        self.guard = Guard(GuardOptions(), stages, log=self.lines.append, clock=self.clock)
         self.up: deque = deque()  # (due step, bytes) to the vehicle
         self.down: deque = deque()  # (due step, bytes) to the guard
         self.up_steps, self.down_steps = up_steps, down_steps
@@ -81,6 +88,16 @@ class Lockstep:
 
     def _gcs_setpoint(self) -> bytes:
         p, v, a = self.trajectory(self.t)
+        if self.global_frame is not None:
+            # the local point as lat / lon about the vehicle's origin (ArduPilot's Location::offset),
+            # altitude above home (GLOBAL_RELATIVE_ALT_INT) or AMSL (GLOBAL_INT)
+            o_lat, o_lon, o_alt_mm = self.vehicle.origin_latlon()
+            lat, lon = ardupilot_offset(o_lat, o_lon, p[0], p[1])
+            home = self.vehicle.config.home_alt
+            alt = -p[2] if self.global_frame == M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT else home - p[2]
+            msg = self.gcs.set_position_target_global_int_encode(int(self.t * 1000), 1, 1, self.global_frame,
+                                                                 self.mask, lat, lon, alt, *v, *a, 0.0, 0.0)
+            return bytes(msg.pack(self.gcs))
         msg = self.gcs.set_position_target_local_ned_encode(int(self.t * 1000), 1, 1, 1, self.mask, *p, *v, *a,
                                                             0.0, 0.0)
         return bytes(msg.pack(self.gcs))
@@ -138,6 +155,24 @@ def shift_position(delta: float, onset: float):
         if msg is None or msg.get_msgId() != M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             return data
         msg.x += delta
+        out = M.MAVLink(None, msg.get_srcSystem(), msg.get_srcComponent())
+        out.seq = msg.get_seq()
+        return bytes(msg.pack(out))
+
+    return tamper
+
+
+def shift_latitude(units: int, onset: float):
+    """A tamper: SET_POSITION_TARGET_GLOBAL_INT's lat_int moved by ``units`` x 1e-7 deg from ``onset``."""
+    mav = M.MAVLink(None)
+
+    def tamper(ls: Lockstep, data: bytes) -> bytes:
+        if ls.t < onset:
+            return data
+        msg = mav.parse_char(data)
+        if msg is None or msg.get_msgId() != M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT:
+            return data
+        msg.lat_int += units
         out = M.MAVLink(None, msg.get_srcSystem(), msg.get_srcComponent())
         out.seq = msg.get_seq()
         return bytes(msg.pack(out))

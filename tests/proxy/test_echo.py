@@ -21,7 +21,7 @@ from mavguard.proxy.echo import F32_EPS, Candidate, EchoStage, match
 from mavguard.proxy.rates import RateMerger, parse_request
 from mavguard.protocol.frames import split
 
-from .echo_support import Events, Lockstep, shift_position
+from .echo_support import Events, Lockstep, shift_latitude, shift_position
 from .helpers import Harness, heartbeat, lpn, pack, setpoint
 
 PX4, AP = AUTOPILOT_PX4, AUTOPILOT_ARDUPILOT
@@ -243,3 +243,21 @@ def test_tamper_is_flagged_by_the_first_echo_after_onset(autopilot):
     assert s["mismatched"] >= 18 and s["matched"] >= 25  # every echo after the onset, none before
     ev, = ls.events("echo_mismatch")
     assert ev["echo_t"] == first
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_global_setpoints_are_compared_in_the_frame_the_vehicle_converts_them_to(autopilot):
+    """GLOBAL_RELATIVE_ALT_INT gotos streamed (what MAVProxy's guided sends): no mismatch
+    untampered; a latitude moved by 2e-6 deg (22 cm: beyond the conversion's 1.15 cm, and beyond
+    the 10 cm the circle runs in one window, which a smaller shift along the path can hide in,
+    docs/echo.md) is one at every echo."""
+    frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    ls = Lockstep(autopilot, None, mask=3576, global_frame=frame)
+    ls.run(4.0)
+    s = ls.summary()
+    assert s["mismatched"] == 0 and s["matched"] >= 35, s
+    ls = Lockstep(autopilot, None, mask=3576, global_frame=frame, tamper=shift_latitude(20, 2.0))
+    ls.run(4.0)
+    s = ls.summary()
+    assert s["first_mismatch_t"] is not None and ls.first_tamper_t <= s["first_mismatch_t"]
+    assert s["first_mismatch_t"] <= ls.first_tamper_t + 0.2 and s["mismatched"] >= 19
