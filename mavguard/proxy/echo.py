@@ -61,7 +61,7 @@ from mavguard.protocol.messages import PositionTargetLocalNed
 
 from . import channels
 from .alert import echo_text
-from .autopilot import AUTOPILOT_ARDUPILOT, LOCAL_PLACEMENT, interpret_setpoint
+from .autopilot import AUTOPILOT_ARDUPILOT, LOCAL_PLACEMENT, interpret
 from .clock import us_of
 from .guard import VEHICLE
 from .rates import RateRequest, effective_rate
@@ -461,12 +461,17 @@ class EchoStage:
         self._add(v, ref, wall, is_global, "gcs", relative)
 
     def guard_setpoint(self, v: VehicleState, msg, wall: float) -> None:
-        """A correction refresh the guard sent (in the GCS's last form; the local equivalent here)."""
-        ref, why = interpret_setpoint(msg, v.autopilot)
-        if ref is None and why.endswith("(rejected)"):
+        """A correction refresh the guard sent, in the GCS's last form: read in the guard's
+        context when it was sent (a global frame needs the origin), as the detect stage does.
+        (Given as its local equivalent, it keeps the GCS setpoint's global tolerance.)"""
+        it = interpret(msg, v.autopilot, self.guard.context(v, wall))
+        if it.ref is None and it.why.endswith("(rejected)"):
             return
         st = self._state(v)
-        self._add(v, ref, wall, st.last_global, "refresh", st.last_relative)
+        placement = it.placement
+        is_global = (placement is not None and placement.is_global) or st.last_global
+        relative = placement is not None and not placement.is_global and placement is not LOCAL_PLACEMENT
+        self._add(v, it.ref, wall, is_global, "refresh", relative or st.last_relative)
 
     # -- the echo ---------------------------------------------------------------------------
     def period(self, v: VehicleState) -> float:
