@@ -45,12 +45,12 @@ from mavguard.protocol.errors import ProtocolError, RemoteProtocolError, Signing
 from mavguard.protocol.frames import parse_frame
 from mavguard.protocol.messages import decode
 from mavguard.estimation.model import Reference
-from mavguard.protocol.messages import SetPositionTargetLocalNed
 from mavguard.protocol.setpoint import (ACCELERATION_IGNORE, FORCE_SET, POSITION_IGNORE, VELOCITY_IGNORE,
                                         replace_setpoint)
 
-from .autopilot import LOCAL_PLACEMENT
+from .autopilot import LOCAL_PLACEMENT, interpret
 from .detect import Estimators
+from .events import decode_setpoint
 from .guard import VEHICLE
 
 __all__ = ["CompensateStage"]
@@ -218,9 +218,21 @@ class CompensateStage:
 
     def _refresh_in_form(self, v, sp, placement, ref, fwd) -> None:
         """The refresh of a global, offset or body frame setpoint: the GCS's message with the
-        corrected fields in its own frame (the pose and origin it was read with).  The
-        engine is told the local reference it carries (``Guard.guard_setpoint`` with its
-        SET_POSITION_TARGET_LOCAL_NED equivalent), which is what the vehicle flies."""
+        corrected fields in its own frame.  A global frame keeps the origin it was read
+        with.  An offset or body frame is relative to the vehicle's pose when the vehicle
+        receives it (ArduPilot adds its current position and rotates by its current yaw,
+        GCS_Mavlink.cpp; PX4 rotates BODY_NED by its current attitude), so the refresh is
+        written against the pose now, not the pose the GCS's message was read with:
+        against that one, every refresh would move the target by the distance the vehicle
+        flew since, and a one-shot offset goto would run away with the vehicle.  The
+        engine is told what the frame carries, read back in the guard's context when it
+        is sent (``Guard.guard_setpoint``), as a replay of the recording reads it."""
+        if not placement.is_global and (placement.offset is not None or placement.Rp is not None
+                                        or placement.Rva is not None):
+            now = interpret(sp, v.autopilot, self.guard.context(v, self.guard.clock()))
+            if now.ref is None or now.placement is None:
+                return  # the pose is not known now: no refresh rather than a wrong one
+            placement = now.placement
         mask, pos, vel, acc = _fields(placement, ref, fwd, sp.type_mask)
         xyz = pos if pos is not None else ((sp.lat_int, sp.lon_int, sp.alt) if placement.is_global
                                            else (sp.x, sp.y, sp.z))
@@ -235,19 +247,12 @@ class CompensateStage:
             msg = _dialect.MAVLink_set_position_target_local_ned_message(
                 sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
                 *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
-        p, vv, a = fwd.position, fwd.velocity, fwd.acceleration
-        nan = float("nan")
-        local_mask = ((0 if p is not None else POSITION_IGNORE) | (0 if vv is not None else VELOCITY_IGNORE)
-                      | (0 if a is not None else ACCELERATION_IGNORE) | (sp.type_mask & 0xC00))
-
-        def vec(x):
-            return (nan, nan, nan) if x is None else tuple(float(c) for c in x)
-
-        equivalent = SetPositionTargetLocalNed(sp.time_boot_ms, *vec(p), *vec(vv), *vec(a), sp.yaw, sp.yaw_rate,
-                                               local_mask, sp.target_system, sp.target_component, 1)
-
         def report(wall: float, data: bytes) -> None:
-            self.guard.guard_setpoint(v, equivalent, wall)
+            try:
+                sent = decode_setpoint(parse_frame(data))
+            except ProtocolError:
+                return
+            self.guard.guard_setpoint(v, sent, wall)
 
         if self.guard.send(VEHICLE, msg, sent=report) is not None:
             self.refreshes += 1

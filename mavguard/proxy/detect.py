@@ -235,8 +235,10 @@ class DetectStage:
         self._tell(v, ref, wall)
 
     def guard_setpoint(self, v: VehicleState, msg, wall: float) -> None:
-        """A correction the guard sent itself: in force at the vehicle from when it was sent."""
-        ref, _ = interpret_setpoint(msg, v.autopilot)
+        """A correction the guard sent itself: in force at the vehicle from when it was sent,
+        read in the guard's context then (a global frame needs the origin, an offset or
+        body frame the pose), as a replay reads it from the recording."""
+        ref, _ = interpret_setpoint(msg, v.autopilot, self.guard.context(v, wall))
         self._tell(v, ref, wall)
 
     def _tell(self, v: VehicleState, ref, wall: float) -> None:

@@ -30,7 +30,7 @@ from mavguard.protocol.messages import SetPositionTargetLocalNed, decode
 from .autopilot import Interpretation, interpret
 
 __all__ = ["Setpoint", "GcsDatagram", "VehicleDatagram", "Telemetry", "GuardSetpoint", "MSG_SETPOINT",
-           "MSG_SETPOINT_GLOBAL", "SETPOINT_IDS", "gcs_datagram", "vehicle_datagram"]
+           "MSG_SETPOINT_GLOBAL", "SETPOINT_IDS", "decode_setpoint", "gcs_datagram", "vehicle_datagram"]
 
 MSG_SETPOINT = SetPositionTargetLocalNed.MSG_ID
 MSG_SETPOINT_GLOBAL = SetPositionTargetGlobalInt.MSG_ID
@@ -63,7 +63,7 @@ class Setpoint:
         m = self._msg
         if m is _UNSET:
             try:
-                m = _decode(self.frame)
+                m = decode_setpoint(self.frame)
             except ProtocolError:
                 m = None
             self._msg = m
@@ -77,7 +77,7 @@ class Setpoint:
             s = self.message()
             if self.new is not None:
                 try:
-                    s = _decode(Frame(self.new, 0, len(self.new), self.frame.msgid, self.frame.crc_status))
+                    s = decode_setpoint(Frame(self.new, 0, len(self.new), self.frame.msgid, self.frame.crc_status))
                 except ProtocolError:
                     pass
             self._sent = s
@@ -111,7 +111,8 @@ class Setpoint:
         return it[1].ref, it[1].why
 
 
-def _decode(frame: Frame):
+def decode_setpoint(frame: Frame):
+    """A SET_POSITION_TARGET_LOCAL_NED or _GLOBAL_INT frame decoded (``SETPOINT_IDS``)."""
     return decode_global(frame) if frame.msgid == MSG_SETPOINT_GLOBAL else decode(frame)
 
 

@@ -204,3 +204,46 @@ def test_a_naive_tangent_plane_is_off_by_decimetres_at_kilometres():
             err = max(err, math.hypot(nn - n, ee - e))
         worst[d] = err
     assert 0.04 < worst[1000.0] < 0.1 and 1.0 < worst[5000.0] < 2.5, worst
+
+
+@pytest.mark.parametrize("frame", [7, 9])  # LOCAL_OFFSET_NED, BODY_OFFSET_NED
+def test_a_refresh_in_an_offset_frame_lands_on_the_correction_after_the_vehicle_moved(frame):
+    """ArduPilot reads an offset or body-offset position against its pose when the message
+    arrives.  The guard's refresh (its own copy of the GCS's setpoint, corrected, sent
+    between the GCS's setpoints) must therefore be written against the pose then, not the
+    pose the GCS's message was read with: otherwise each refresh moves the target by
+    the distance the vehicle flew since, and a one-shot offset goto runs away."""
+    from mavguard.proxy.compensate import CompensateStage
+    from mavguard.proxy.detect import Estimators
+
+    v = _vehicle("ardupilot")
+    h = _guard_for(v, "ardupilot")
+    data = _pack(_setpoint(v, "local", frame, MASKS["pos"]))
+    outcome, target = _mock_reads(v, data)
+    assert outcome == "accepted"
+    h.from_gcs(data)
+    gv = h.guard.vehicles[1]
+    sp = Setpoint(split(data)[0])
+    it = sp.interpreted(3, h.guard.context(gv, h.clock()))
+    ref = it.ref
+    start = np.array(v.plant.state.position, float)
+    for _ in range(1000):  # 2 s: the vehicle flies towards the GCS's target
+        v.step()
+    moved = np.array(v.plant.state.position, float) - start
+    assert np.linalg.norm(moved) > 0.5
+    enc = v.encoder
+    v.take_outbox()
+    h.clock.t += 2.0
+    h.from_vehicle(enc.pack(v._build(M.MAVLINK_MSG_ID_ATTITUDE)), enc.pack(v._build(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)))
+    h.outbox()
+    comp = CompensateStage(Estimators(lambda m: None, "compensate"), True)
+    comp.attach(h.guard)
+    fwd = ref.shifted(dp=np.array((0.7, -0.4, 0.2)))
+    comp._refresh_in_form(gv, sp.message(), it.placement, ref, fwd)
+    sent = [d for _, d in h.outbox() if split(d)[0].msgid == 84]
+    assert len(sent) == 1 and comp.refreshes == 1
+    outcome2, target2 = _mock_reads(v, sent[0])
+    assert outcome2 == "accepted"
+    # where the vehicle now flies: the corrected target, to the pose's age in the guard
+    # (the telemetry it just got) and float32 on the wire
+    np.testing.assert_allclose(target2.position, fwd.position, atol=0.02)
