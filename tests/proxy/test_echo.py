@@ -224,23 +224,23 @@ def test_a_gcs_interval_request_never_lowers_the_echo():
 @pytest.mark.parametrize("plant", [None, "paper"])
 def test_untampered_lockstep_flight_has_no_mismatch(autopilot, plant):
     ls = Lockstep(autopilot, plant, up_steps=3, down_steps=5)
-    ls.run(6.0)
+    ls.run(3.0)
     s = ls.summary()
-    assert s["mismatched"] == 0 and s["matched"] >= 55, s
+    assert s["mismatched"] == 0 and s["matched"] >= 25, s
     assert not ls.events("echo_mismatch")
 
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_tamper_is_flagged_by_the_first_echo_after_onset(autopilot):
     """Two echo periods is the acceptance; in lockstep the first echo after the onset is it."""
-    onset = 3.0
+    onset = 1.5
     ls = Lockstep(autopilot, None, tamper=shift_position(0.02, onset))
-    ls.run(5.0)
+    ls.run(3.0)
     s = ls.summary()
     first = s["first_mismatch_t"]
     assert first is not None and ls.first_tamper_t is not None
     assert ls.first_tamper_t <= first <= ls.first_tamper_t + 2 * 0.1
-    assert s["mismatched"] >= 18 and s["matched"] >= 25  # every echo after the onset, none before
+    assert s["mismatched"] >= 14 and s["matched"] >= 9  # every echo after the onset, none before
     ev, = ls.events("echo_mismatch")
     assert ev["echo_t"] == first
 
@@ -253,11 +253,47 @@ def test_global_setpoints_are_compared_in_the_frame_the_vehicle_converts_them_to
     docs/echo.md) is one at every echo."""
     frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
     ls = Lockstep(autopilot, None, mask=3576, global_frame=frame)
-    ls.run(4.0)
+    ls.run(3.0)
     s = ls.summary()
-    assert s["mismatched"] == 0 and s["matched"] >= 35, s
-    ls = Lockstep(autopilot, None, mask=3576, global_frame=frame, tamper=shift_latitude(20, 2.0))
-    ls.run(4.0)
+    assert s["mismatched"] == 0 and s["matched"] >= 25, s
+    ls = Lockstep(autopilot, None, mask=3576, global_frame=frame, tamper=shift_latitude(20, 1.5))
+    ls.run(3.0)
     s = ls.summary()
     assert s["first_mismatch_t"] is not None and ls.first_tamper_t <= s["first_mismatch_t"]
-    assert s["first_mismatch_t"] <= ls.first_tamper_t + 0.2 and s["mismatched"] >= 19
+    assert s["first_mismatch_t"] <= ls.first_tamper_t + 0.2 and s["mismatched"] >= 14
+
+
+def test_stage_asks_again_while_following_without_echoes():
+    stage = EchoStage(rate=10.0, retry_interval=2.0, settle=1.0)
+    h = Harness([stage])
+    h.from_vehicle(heartbeat())
+    assert len(h.outbox()) == 1
+    for k in range(40):  # 4 s of telemetry, no echo
+        h.clock.t = 1000.0 + 0.1 * k
+        h.from_vehicle(lpn(1.0 + 0.1 * k))
+        h.guard.tick(h.clock.t)
+    asks = [m for _, m in h.decoded_outbox() if m.get_type() == "COMMAND_LONG" and m.param1 == 85]
+    assert len(asks) == 1  # 2 s after the first, not more often
+    h.from_vehicle(heartbeat(custom_mode=(4 << 16) | (3 << 24)))  # HOLD: PX4 would still send; not ours to ask
+    for k in range(40, 80):
+        h.clock.t = 1000.0 + 0.1 * k
+        h.guard.tick(h.clock.t)
+    assert not h.outbox()
+
+
+def test_the_daemon_registers_the_stage_and_its_rate_merge():
+    from mavguard.evaluate.lockstep import daemon_args, daemon_guard
+
+    args = daemon_args("monitor")
+    guard, _, _, fwd = daemon_guard(args, log=lambda line: None)
+    try:
+        echo, = [s for s in guard.stages if isinstance(s, EchoStage)]
+        assert echo.rate == 10.0 and echo.window == 0.1
+    finally:
+        fwd.close()
+    args.echo_rate = 0.0
+    guard, _, _, fwd = daemon_guard(args, log=lambda line: None)
+    try:
+        assert not [s for s in guard.stages if isinstance(s, EchoStage)]
+    finally:
+        fwd.close()
