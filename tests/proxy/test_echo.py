@@ -220,8 +220,10 @@ def test_a_gcs_interval_request_never_lowers_the_echo():
 
 # -- in lockstep with the mock vehicle, both faces ----------------------------------------------
 
+# the stock controllers' flights cost ~1 s each on a loaded machine: in the full suite only
+# (the slow marker's other use: the longest in-process flights)
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-@pytest.mark.parametrize("plant", [None, "paper"])
+@pytest.mark.parametrize("plant", [pytest.param(None, marks=pytest.mark.slow, id="stock"), "paper"])
 def test_untampered_lockstep_flight_has_no_mismatch(autopilot, plant):
     ls = Lockstep(autopilot, plant, up_steps=3, down_steps=5)
     ls.run(3.0)
@@ -245,7 +247,7 @@ def test_tamper_is_flagged_by_the_first_echo_after_onset(autopilot):
     assert ev["echo_t"] == first
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+@pytest.mark.parametrize("autopilot", [pytest.param("px4", marks=pytest.mark.slow), "ardupilot"])
 def test_global_setpoints_are_compared_in_the_frame_the_vehicle_converts_them_to(autopilot):
     """GLOBAL_RELATIVE_ALT_INT gotos streamed (what MAVProxy's guided sends): no mismatch
     untampered; a latitude moved by 2e-6 deg (22 cm: beyond the conversion's 1.15 cm, and beyond
