@@ -46,7 +46,7 @@ takes part in ``rates.RateMerger`` (``merge``), so a GCS's own interval request 
 lowers it.  Reports: an ``echo_mismatch`` event (CRITICAL, STATUSTEXT) when evidence
 begins, ``echo_match`` when ``clear_after`` echoes in a row match again; per vehicle
 ``echo`` in the summary and ``/guard/status``; one ``/guard/echo`` document per echo
-in the MCAP (``channels.echo``).
+in the MCAP and the live view (``channels.echo``).
 """
 
 from __future__ import annotations
@@ -347,7 +347,7 @@ class _State:
 
 class EchoStage:
     def __init__(self, rate: float = 10.0, window: float = 0.1, request: bool = True, clear_after: int = 3,
-                 retry_interval: float = 2.0, settle: float = 1.0, recorder=None):
+                 retry_interval: float = 2.0, settle: float = 1.0, recorder=None, live=None):
         if not rate > 0:
             raise ValueError("the echo rate must be positive")
         if not window > 0:
@@ -358,7 +358,8 @@ class EchoStage:
         self.clear_after = int(clear_after)
         self.retry_interval = retry_interval
         self.settle = settle
-        self.recorder = recorder  # record.RecordStage or None: /guard/echo
+        self.recorder = recorder  # record.RecordStage or None: /guard/echo in the MCAP
+        self.live = live  # liveview.LiveViewStage or None: /guard/echo served live
         self.guard = None
         self._st: dict[int, _State] = {}
 
@@ -523,10 +524,14 @@ class EchoStage:
                 self.guard.event("echo_mismatch", echo_text(True, vd.excess, vd.field), "critical", v,
                                  statustext=True, reason="echo", excess=vd.excess, field=vd.field,
                                  echo_t=vd.t)
-        rec = self.recorder
-        if rec is not None and getattr(rec, "mcap", None) is not None:
+        rec, live = self.recorder, self.live
+        if (rec is not None and getattr(rec, "mcap", None) is not None) or live is not None:
             doc, t = channels.echo(v, msg, vd, st.evidence)
-            rec._call(rec.mcap.record, "/guard/echo", doc, us_of(wall) * 1000, t)
+            t_ns = us_of(wall) * 1000
+            if live is not None:  # the same document the MCAP holds, t_vehicle in it
+                live._put("/guard/echo", channels.with_time(dict(doc), t), t_ns)
+            if rec is not None and getattr(rec, "mcap", None) is not None:
+                rec._call(rec.mcap.record, "/guard/echo", doc, t_ns, t)
 
     def describe(self, v: VehicleState, doc: dict) -> None:
         st = self._st.get(v.sysid)

@@ -160,7 +160,15 @@ def echo_frame(t, p, mask=0x0DF8 | 0, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0)):
 
 
 def test_stage_asks_for_the_echo_and_reports_a_mismatch_as_its_own_reason():
-    stage = EchoStage(rate=10.0, window=0.1)
+    class Live:  # the live view's queue (liveview.LiveViewStage._put)
+        def __init__(self):
+            self.docs = []
+
+        def _put(self, topic, doc, t_ns):
+            self.docs.append((topic, doc, t_ns))
+
+    live = Live()
+    stage = EchoStage(rate=10.0, window=0.1, live=live)
     seen = Events()
     h = Harness([stage, seen])
     h.from_vehicle(heartbeat())
@@ -183,6 +191,9 @@ def test_stage_asks_for_the_echo_and_reports_a_mismatch_as_its_own_reason():
     ev, = [e for e in seen.events if e["event"] == "echo_mismatch"]
     assert ev["severity"] == 2 and ev["reason"] == "echo" and ev["field"] == "position"
     assert abs(ev["excess"] - 0.05) < 1e-6
+    assert [d["status"] for _, d, _ in live.docs][-3:] == ["match", "mismatch", "mismatch"]
+    assert {topic for topic, _, _ in live.docs} == {"/guard/echo"} and live.docs[-1][1]["evidence"] is True
+    assert abs(live.docs[-1][1]["t_vehicle"] - 1.581) < 1e-9
     texts = [m.text for _, m in h.decoded_outbox() if m.get_type() == "STATUSTEXT"]
     assert texts == []  # no alert stage in this guard: the event is the stage's output
 
