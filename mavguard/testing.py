@@ -85,6 +85,7 @@ from .sim import harmonic_omega
 __all__ = [
     "GuardProcess", "Stack", "SitlProcessError", "guard_argv", "start_guard", "start_stack",
     "fly_scenario", "shifted_scenario", "guard_config_for", "toml_dumps", "flag_sequence",
+    "replay_against_live", "transitions",
     "DEFAULT_RAMP", "default_t0", "MavproxyProcess", "MAVPROXY_RECIPE", "mavproxy_argv", "start_mavproxy",
 ]
 
@@ -411,6 +412,49 @@ def flag_sequence(flags: list) -> list:
     for f in flags:
         if not out or out[-1] != f["flag"]:
             out.append(f["flag"])
+    return out
+
+
+def replay_against_live(mcap: Union[str, Path], recording: Union[str, Path, None] = None) -> dict:
+    """Replay a guard's recording (``recording``: its MCAP or tlog; default the MCAP) with
+    the configuration the MCAP's metadata names, and line it up with what the live guard
+    recorded in the MCAP: {"live": [(t, flag, compensated)], "replay": [...], "live_F_hat",
+    "replay_F_hat" (arrays), "mode"}.  A test asserts the transitions and F_hat."""
+    import numpy as np
+
+    from mavguard.config import GuardConfig
+    from mavguard.estimation.gains import load_gains
+    from mavguard.paths import shipped
+    from mavguard.recording import iter_mcap_records
+    from mavguard.replay.run import replay
+    from mavguard.replay.source import mcap_metadata
+
+    flags, fh = [], []
+    for topic, _, doc in iter_mcap_records(mcap, topics=["/guard/flag", "/guard/estimate"]):
+        if topic == "/guard/flag":
+            flags.append((doc["t_vehicle"], doc["flag"], doc["compensated"]))
+        else:
+            fh.append((doc["t_vehicle"], doc["F_hat"]))
+    meta = mcap_metadata(str(mcap))["mavguard"]
+    cfg = GuardConfig.from_dict(json.loads(meta["config_toml"]))
+    gains = load_gains(shipped("gains/default.json"))
+    configs = {"monitor": cfg.engine_config(gains, compensation="none"),
+               "compensate": cfg.engine_config(gains, compensation=cfg.compensation.mode)}
+    rep = replay(str(recording or mcap), lambda m: configs[m])
+    tr = next(iter(rep.vehicles.values())).track if rep.vehicles else None
+    got = [] if tr is None else list(zip(tr.t.tolist(), tr.flag.tolist(), tr.compensated.tolist()))
+    return {"live": flags, "replay": got, "mode": rep.mode,
+            "live_F_hat": np.array([f for _, f in fh]).reshape(-1, 3),
+            "replay_F_hat": np.zeros((0, 3)) if tr is None else np.asarray(tr.F_hat)}
+
+
+def transitions(seq: list) -> list:
+    """(t, flag, compensated) where (flag, compensated) changes."""
+    out, last = [], None
+    for t, f, c in seq:
+        if (f, c) != last:
+            out.append((t, f, c))
+            last = (f, c)
     return out
 
 

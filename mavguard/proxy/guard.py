@@ -83,8 +83,8 @@ GEO_IDS = frozenset((GlobalPositionInt.MSG_ID, GpsGlobalOrigin.MSG_ID, HomePosit
 VEHICLE_INTEREST = frozenset((MSG_HEARTBEAT, MSG_ATTITUDE, MSG_LPN, MSG_ACK, MSG_PARAM_VALUE))
 #: the vehicle's echo of the target it flies (``echo.EchoStage``)
 ECHO_IDS = frozenset((PositionTargetLocalNed.MSG_ID,))
-#: ... and what the live guard also reads: the anchors (a replay does not read global setpoints
-#: yet) and the echo
+#: ... and what the guard also reads, live and in a replay: the anchors a global setpoint is
+#: converted with, and the echo
 GUARD_INTEREST = VEHICLE_INTEREST | GEO_IDS | ECHO_IDS
 # Commands after whose acceptance the vehicle may no longer track setpoints (it lands,
 # returns, takes off, changes mode, starts a mission, disarms): the estimator pauses until

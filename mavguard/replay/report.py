@@ -61,7 +61,7 @@ def paragraph(rep: Replay, reference_note: str = "") -> str:
         elif c["setpoints"]:
             s += f"none usable ({c['setpoints']} setpoints, all unusable: {', '.join(vr.ref_problems) or '?'})"
         else:
-            s += "none (the log has no SET_POSITION_TARGET_LOCAL_NED from a GCS)"
+            s += "none (the log has no SET_POSITION_TARGET_LOCAL_NED or _GLOBAL_INT from a GCS)"
         s += "."
         est = c["estimated"]
         if est:

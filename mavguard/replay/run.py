@@ -121,15 +121,16 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
     """Run the file's events through the guard and the engine.
 
     ``engine_config(mode)`` gives the EngineConfig for "monitor" or "compensate";
-    ``mode`` None: compensate when the file holds rewritten setpoints (the live guard
-    compensated), else what the recording's metadata says, else monitor.
+    ``mode`` None: compensate when the file holds rewritten setpoints or the guard's own
+    correction refreshes (the live guard compensated: a one-shot goto is only refreshed,
+    never rewritten), else what the recording's metadata says, else monitor.
     """
     t0 = time.perf_counter()
     info, calls, evs = guard_pass(path, use_attitude, progress)
     run_mode = mode
     if run_mode is None:
         live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
-        run_mode = ("compensate" if info.rewritten else
+        run_mode = ("compensate" if info.rewritten or info.guard_setpoints else
                     live if live in ("monitor", "compensate") else "monitor")
     vehicles = {}
     for sysid, vc in calls.items():

@@ -11,7 +11,7 @@ tlog (MAVProxy / QGroundControl / mavguard): one record per frame; the two low b
 of the timestamp are the link (MAVProxy's convention, which mavguard's recorder
 follows: 0 from the vehicle, 3 to the vehicle; mavguard writes the GCS's original of
 a rewritten setpoint on link 1 just before its forwarded form on link 3).  A setpoint
-(SET_POSITION_TARGET_LOCAL_NED) is a GCS frame wherever it was logged; every other
+(SET_POSITION_TARGET_LOCAL_NED or _GLOBAL_INT) is a GCS frame wherever it was logged; every other
 frame is read as the vehicle's (GCS heartbeats and the guard's own frames among
 them are ignored by the guard as they are live).  MAVProxy tags only the frames it
 receives from its master (0) and its own (3); what it forwards from a GCS keeps the
@@ -23,9 +23,10 @@ be misread.
 The whole tlog is read into memory and indexed at once (``protocol.batch``): the
 records chained by their lengths, every frame checked as ``split`` checks it, the
 file ending where ``TlogReader`` would stop (with its reason), and only the frames of
-the ids the guard reads (``Guard.VEHICLE_INTEREST``, setpoints) decoded, into events
-that carry their messages (ATTITUDE, LOCAL_POSITION_NED and the setpoints as named
-tuples of their fields, ``RECORDS``); the others are counted.
+the ids the guard reads (``Guard.GUARD_INTEREST``: its telemetry, the geodetic anchors a
+global setpoint is converted with, the echo; and the setpoints, local and global)
+decoded, into events that carry their messages (ATTITUDE, LOCAL_POSITION_NED and the
+local setpoints as named tuples of their fields, ``RECORDS``); the others are counted.
 
 MCAP (mavguard's ``--record``): frames by channel, read in the order they were
 written (the order the guard handled them); a ``/mavlink/forwarded_to_vehicle`` frame
@@ -44,10 +45,12 @@ import numpy as np
 from ..protocol.batch import FrameArray
 from ..protocol.errors import ProtocolError
 from ..protocol.frames import Frame, parse_frame, split
-from ..protocol.messages import DECODERS, Attitude, Heartbeat, LocalPositionNed, SetPositionTargetLocalNed, decode
+from ..protocol.globalpos import GLOBAL_DECODERS
+from ..protocol.messages import DECODERS, Attitude, Heartbeat, LocalPositionNed, SetPositionTargetLocalNed
 from ..proxy.clock import seconds
-from ..proxy.events import GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram
-from ..proxy.guard import VEHICLE_INTEREST
+from ..proxy.events import (SETPOINT_IDS, GcsDatagram, GuardSetpoint, Setpoint, Telemetry, VehicleDatagram,
+                            decode_setpoint)
+from ..proxy.guard import GUARD_INTEREST
 from .inventory import Contents, ContentsBuilder
 from .tlog_index import FileChanged, read_index
 
@@ -55,6 +58,9 @@ __all__ = ["ReplayError", "SourceInfo", "batched", "detect_format", "events", "m
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SETPOINT = SetPositionTargetLocalNed.MSG_ID
+_SETPOINTS = np.array(sorted(SETPOINT_IDS))
+#: every message class a tlog's events may carry, by id
+_ALL_DECODERS = {**DECODERS, **GLOBAL_DECODERS}
 #: who the guard is on the vehicle link (GuardOptions' defaults: the recording's own
 #: identity when the MCAP metadata names it)
 GUARD_IDENTITY = (255, 191)
@@ -82,6 +88,7 @@ class SourceInfo:
     signed: int = 0
     garbage: int = 0  # tlog: byte runs that are no record; MCAP: non-frame runs in frames
     rewritten: int = 0
+    guard_setpoints: int = 0  # setpoints the guard sent itself (correction refreshes): it compensated
     # what a tlog's reading skipped or could not verify (TlogGap kinds; docs/replay.md, Real logs)
     corrupt: int = 0  # whole records: bad CRC or flags (no other CRC_EXTRA fits), or timestamp
     truncated: int = 0  # records cut by the next one
@@ -180,11 +187,11 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
         ls, first, cnt = np.unique(link, return_index=True, return_counts=True)
         info.links = {int(ls[i]): int(cnt[i]) for i in np.argsort(first)}
     # a link-1 setpoint (the GCS's original) with its forwarded form right after it on link 3
-    sp = fr.msgid == SETPOINT
+    sp = np.isin(fr.msgid, _SETPOINTS)
     same = np.zeros(R, bool)
     if R > 1:
         a = np.arange(R - 1)
-        same[:-1] = ((link[:-1] == 1) & sp[:-1] & (link[1:] == 3) & sp[1:]
+        same[:-1] = ((link[:-1] == 1) & sp[:-1] & (link[1:] == 3) & sp[1:] & (fr.msgid[a] == fr.msgid[a + 1])
                      & (fr.B[fr.off[a]] == fr.B[fr.off[a + 1]]) & (fr.seq[a] == fr.seq[a + 1])
                      & (fr.sysid[a] == fr.sysid[a + 1]) & (fr.compid[a] == fr.compid[a + 1]))
     consumed = np.zeros(R, bool)
@@ -200,7 +207,8 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
         info.unknown_ids = dict(zip(ids.tolist(), cnt.tolist()))
     info.contents = lambda: _contents(fr, wall, keep)
     guard_sp = sp & (link == 3) & (fr.sysid == GUARD_IDENTITY[0]) & (fr.compid == GUARD_IDENTITY[1])
-    wanted = np.isin(fr.msgid, np.array(sorted(VEHICLE_INTEREST))) & ~sp
+    info.guard_setpoints = int((guard_sp & keep).sum())
+    wanted = np.isin(fr.msgid, np.array(sorted(GUARD_INTEREST))) & ~sp
     take = np.flatnonzero((wanted | sp) & keep)
     # decode what the guard reads, one message class at a time (the high-rate telemetry, which
     # the guard reads field by field, as named tuples of the same fields); then the events in
@@ -210,11 +218,15 @@ def _tlog(info: SourceInfo, progress) -> Iterator:
     for mid in np.unique(mid_t).tolist():
         at = np.flatnonzero(mid_t == mid)
         sel = take[at]
-        dec = fr.records(sel, DECODERS[mid]) if mid in RECORDS else fr.decode(sel, DECODERS[mid])
+        dec = fr.records(sel, _ALL_DECODERS[mid]) if mid in RECORDS else fr.decode(sel, _ALL_DECODERS[mid])
         for i, m in zip(at.tolist(), dec):
             M[i] = m
     repl = np.flatnonzero(same) + 1  # the forwarded forms: (their bytes, decoded) by original
-    sent = dict(zip((repl - 1).tolist(), zip(fr.frames(repl), fr.records(repl, SetPositionTargetLocalNed))))
+    sent: dict = {}
+    for mid in np.unique(fr.msgid[repl]).tolist():
+        r = repl[fr.msgid[repl] == mid]
+        dec = fr.records(r, _ALL_DECODERS[mid]) if mid in RECORDS else fr.decode(r, _ALL_DECODERS[mid])
+        sent.update(zip((r - 1).tolist(), zip(fr.frames(r), dec)))
     kind = np.where(sp, np.where(guard_sp, 2, 0), 1)[take].tolist()
     W = wall[take]
     T, TNS = W.tolist(), (W * 1e9).astype(np.int64).tolist()  # int(w * 1e9), as the live stamps
@@ -269,7 +281,7 @@ def _items(info: SourceInfo, raw: bytes, wall: float, found: ContentsBuilder) ->
 
 
 def _gcs(wall: float, t_ns: int, items: list, new: Optional[bytes] = None) -> GcsDatagram:
-    sps = [Setpoint(it, new=new) for it in items if type(it) is Frame and it.msgid == SETPOINT]
+    sps = [Setpoint(it, new=new) for it in items if type(it) is Frame and it.msgid in SETPOINT_IDS]
     return GcsDatagram(wall, t_ns, items, sps)
 
 
@@ -311,7 +323,7 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                 continue
             if topic == "/mavlink/gcs_to_vehicle":
                 items = _items(info, raw, wall, found)
-                if _msgid(raw) == SETPOINT:
+                if _msgid(raw) in SETPOINT_IDS:
                     # hold it for its forwarded form (which follows it in log time)
                     yield from flush(upto=8)
                     pending[msg.sequence] = [wall, msg.log_time, items, None]
@@ -321,10 +333,11 @@ def _mcap(info: SourceInfo, progress) -> Iterator:
                     yield _gcs(wall, msg.log_time, items)
                 continue
             if topic == "/mavlink/guard_to_vehicle":
-                if _msgid(raw) == SETPOINT:
+                if _msgid(raw) in SETPOINT_IDS:
+                    info.guard_setpoints += 1
                     yield from flush()
                     try:
-                        yield GuardSetpoint(wall, msg.log_time, decode(parse_frame(raw)))
+                        yield GuardSetpoint(wall, msg.log_time, decode_setpoint(parse_frame(raw)))
                     except ProtocolError:  # not a frame: the live guard sent none such
                         pass
                 continue

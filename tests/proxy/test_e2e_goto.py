@@ -16,11 +16,12 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import pytest
 from pymavlink import mavutil
 
 from mavguard.recording import iter_mcap_records
-from mavguard.testing import start_stack
+from mavguard.testing import replay_against_live, start_stack, transitions
 from sitl_mock.location import ardupilot_offset, ardupilot_vector_from_origin_ne
 
 pytestmark = pytest.mark.slow
@@ -85,9 +86,9 @@ class Gcs:
         self.m.close()
 
 
-def _fly(tmp_path, mode: str, onset: float, legs, leg_s: float = LEG_S, record=None) -> dict:
+def _fly(tmp_path, mode: str, onset: float, legs, leg_s: float = LEG_S, record=None, tlog=None) -> dict:
     st = start_stack(scenario=None, autopilot="ardupilot", speed=SPEED, mode=mode, t0=0.0, work_dir=tmp_path,
-                     record=record,
+                     record=record, tlog=tlog,
                      attack={"kind": "step", "magnitude": list(BIAS), "onset": onset},
                      vehicle_kwargs={"airborne": True, "initial_position": (0.0, 0.0, -ALT), "plant": "paper"})
     gcs = None
@@ -146,7 +147,8 @@ def test_one_shot_goto_is_protected(tmp_path):
     "Compensated": the correction in force reaches 90 % of the attack it cancels
     (|u_c| >= 0.9 kp |bias|, kp = 6 on the paper's vehicle)."""
     rec = tmp_path / "g.mcap"
-    res = _fly(tmp_path, "compensate", onset=T_FIRST - 0.5, legs=((4.0, 2.0),), leg_s=12.0, record=rec)
+    res = _fly(tmp_path, "compensate", onset=T_FIRST - 0.5, legs=((4.0, 2.0),), leg_s=12.0, record=rec,
+               tlog=tmp_path / "g.tlog")
     flags = res["flags"]
     t_sent = res["sent"][0]
     need = 0.9 * 6.0 * math.hypot(*BIAS)
@@ -162,3 +164,10 @@ def test_one_shot_goto_is_protected(tmp_path):
     assert first is not None and first - t_sent <= 1.5
     assert comp is not None and comp - t_sent <= 2.0
     assert miss <= 0.3
+    # the recording replays to the live guard's decisions: the global goto, the origin it is
+    # converted with and the guard's own global refreshes are read from the files
+    for which in ("g.mcap", "g.tlog"):
+        r = replay_against_live(rec, tmp_path / which)
+        assert len(r["live"]) > 100 and len(r["replay"]) == len(r["live"]), which
+        assert transitions(r["replay"]) == transitions(r["live"]), which
+        np.testing.assert_allclose(r["replay_F_hat"], r["live_F_hat"], rtol=1e-9, atol=1e-9, err_msg=which)

@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from mavguard.protocol import CrcStatus, build_frame, decode, sign_frame, split
+from mavguard.protocol import CrcStatus, build_frame, sign_frame, split
 from mavguard.protocol.messages import (
     Attitude,
     CommandAck,
@@ -19,10 +19,10 @@ from mavguard.protocol.messages import (
     SystemTime,
 )
 from mavguard.proxy.clock import seconds
-from mavguard.proxy.events import GuardSetpoint, gcs_datagram, vehicle_datagram
+from mavguard.proxy.events import SETPOINT_IDS, GuardSetpoint, decode_setpoint, gcs_datagram, vehicle_datagram
 from mavguard.recording import Direction, McapRecorder, TlogWriter, iter_tlog
 from mavguard.replay.run import guard_calls, guard_pass, replay
-from mavguard.replay.source import SETPOINT, ReplayError, SourceInfo, batched, events
+from mavguard.replay.source import ReplayError, SourceInfo, batched, events
 from mavguard.replay.synth import SynthOptions, write_flight_tlog
 
 FIELDS = ("ref_p", "ref_v", "ref_a", "ref_yaw", "t", "p", "v", "att", "ref", "ev_t", "ev_ref", "ev_before")
@@ -66,19 +66,20 @@ def oracle_events(path):
             if held is not None:
                 h_wall, h_raw, h_fr = held
                 held = None
-                if link == 3 and fr.msgid == SETPOINT and (fr.seq, fr.sysid, fr.compid, raw[0]) == (
+                if link == 3 and fr.msgid == h_fr.msgid and (fr.seq, fr.sysid, fr.compid, raw[0]) == (
                         h_fr.seq, h_fr.sysid, h_fr.compid, h_raw[0]):
                     info.rewritten += 1
                     yield gcs_datagram(h_raw, h_wall, int(h_wall * 1e9), {0: raw})
                     continue
                 yield gcs_datagram(h_raw, h_wall, int(h_wall * 1e9))
             counted(raw)
-            if fr.msgid == SETPOINT:
+            if fr.msgid in SETPOINT_IDS:
                 if link == 1:
                     held = (wall, raw, fr)
                     continue
                 if link == 3 and (fr.sysid, fr.compid) == (255, 191):
-                    yield GuardSetpoint(wall, int(wall * 1e9), decode(fr))
+                    info.guard_setpoints += 1
+                    yield GuardSetpoint(wall, int(wall * 1e9), decode_setpoint(fr))
                     continue
                 yield gcs_datagram(raw, wall, int(wall * 1e9))
             else:
