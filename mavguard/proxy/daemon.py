@@ -259,7 +259,8 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
         raise UserError("--echo-rate must be >= 0 and --echo-window positive")
     if echo_rate > 0:  # the vehicle's echo as evidence (proxy/echo.py)
         from .echo import EchoStage
-        echo = EchoStage(echo_rate, args.echo_window, request=not args.no_rate_requests, recorder=record, live=live)
+        echo = EchoStage(echo_rate, args.echo_window, request=not args.no_rate_requests, recorder=record, live=live,
+                         estimators=estimators)
         stages.insert(3, echo)
     if live is not None:  # before the record stage: /guard/status carries its counters
         stages.append(live)

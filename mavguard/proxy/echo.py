@@ -56,6 +56,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Optional
 
+from mavguard.estimation.model import Reference
 from mavguard.protocol.build import set_message_interval
 from mavguard.protocol.messages import PositionTargetLocalNed
 
@@ -151,7 +152,28 @@ def ardupilot_submode(ref) -> Optional[str]:
     return None
 
 
-def expected_ranges(cand: Candidate, autopilot: Optional[int], tau: tuple[float, float]) -> dict:
+def px4_velocity_limited(ref, vel_max) -> Optional[object]:
+    """The velocity PX4 runs on for a velocity-only setpoint: ``PositionControl::_positionControl``
+    with no position part, ``ControlMath::constrainXY`` scales the horizontal feed-forward to
+    MPC_XY_VEL_MAX, the vertical is clamped to -MPC_Z_VEL_MAX_UP .. MPC_Z_VEL_MAX_DN.  None when
+    the limits are not known or do not bite."""
+    if vel_max is None or ref.position is not None or ref.velocity is None:
+        return None
+    h, up, down = (float(c) for c in vel_max)
+    vx, vy, vz = (float(c) for c in ref.velocity)
+    n = math.hypot(vx, vy)
+    lx, ly, lz = vx, vy, vz
+    if math.isfinite(h) and n > h > 0.0:
+        lx, ly = vx / n * h, vy / n * h
+    if math.isfinite(up) and math.isfinite(down):
+        lz = min(max(vz, -up), down)
+    if (lx, ly, lz) == (vx, vy, vz):
+        return None
+    return Reference(None, (lx, ly, lz), ref.acceleration, ref.yaw)
+
+
+def expected_ranges(cand: Candidate, autopilot: Optional[int], tau: tuple[float, float],
+                    px4_roundings: float = 1.0) -> dict:
     """What the vehicle echoes for ``cand`` with tau (time in force) in ``tau``: field name
     -> (lo[3], hi[3], extra tolerance[3], roundings), "mask" -> the type_mask bits that must
     be clear (the groups the echo carries) and "absent" -> those that must be set."""
@@ -199,8 +221,9 @@ def expected_ranges(cand: Candidate, autopilot: Optional[int], tau: tuple[float,
         return out
     # PX4 (and any other autopilot): PositionControl's _pos_sp is the setpoint as given
     # (float32, copied); _vel_sp and _acc_sp are controller outputs unless nothing of a
-    # lower order is controlled.  One rounding: a global setpoint's local value is a double here.
-    rel = 1.0
+    # lower order is controlled.  One rounding: a global setpoint's local value is a double here
+    # (four for a velocity PX4 limited: hypot, divide, multiply, and the limit's own float).
+    rel = px4_roundings
     if p is not None:
         out["position"] = (p, p, geo, rel)
         out["mask"] = POS_BITS
@@ -276,11 +299,13 @@ def _excess(echo, exp: dict) -> tuple[float, Optional[str]]:
 
 
 def match(echo, history, autopilot: Optional[int], window: float, period: float,
-          slack: float = 0.002) -> Verdict:
+          slack: float = 0.002, vel_max=None) -> Verdict:
     """Judge one echo (a decoded POSITION_TARGET_LOCAL_NED) against ``history``: the
     ``Candidate``s sent to the vehicle, oldest first.  ``window``: the bound on the round
     trip (vehicle s); ``period``: the autopilot's controller period; ``slack``: the guard's
-    vehicle-clock extrapolation error.  See the module docstring."""
+    vehicle-clock extrapolation error; ``vel_max``: the vehicle's velocity limits (horizontal,
+    up, down) when known (a PX4 velocity-only setpoint beyond them is flown limited).  See the
+    module docstring."""
     t_e = echo.time_boot_ms / 1000.0
     if echo.coordinate_frame != MAV_FRAME_LOCAL_NED:
         return Verdict(t_e, "skipped", "echo frame not LOCAL_NED")
@@ -312,6 +337,13 @@ def match(echo, history, autopilot: Optional[int], window: float, period: float,
             continue
         compared = True
         ex, where = _excess(echo, exp)
+        if ex > 0.0 and autopilot != AUTOPILOT_ARDUPILOT:
+            limited = px4_velocity_limited(c.ref, vel_max)
+            if limited is not None:
+                lim = Candidate(c.t, limited, c.is_global, c.source, c.relative)
+                ex2, where2 = _excess(echo, expected_ranges(lim, autopilot, tau, px4_roundings=4.0))
+                if ex2 < ex:
+                    ex, where = ex2, where2
         if ex <= 0.0:
             return Verdict(t_e, "match", "", len(cands), 0.0, None, c.t, t_e - c.t)
         if best_field is None or (best_ex is None and not math.isinf(ex)) or (best_ex is not None and ex < best_ex):
@@ -347,7 +379,7 @@ class _State:
 
 class EchoStage:
     def __init__(self, rate: float = 10.0, window: float = 0.1, request: bool = True, clear_after: int = 3,
-                 retry_interval: float = 2.0, settle: float = 1.0, recorder=None, live=None):
+                 retry_interval: float = 2.0, settle: float = 1.0, recorder=None, live=None, estimators=None):
         if not rate > 0:
             raise ValueError("the echo rate must be positive")
         if not window > 0:
@@ -360,6 +392,7 @@ class EchoStage:
         self.settle = settle
         self.recorder = recorder  # record.RecordStage or None: /guard/echo in the MCAP
         self.live = live  # liveview.LiveViewStage or None: /guard/echo served live
+        self.estimators = estimators  # detect.Estimators or None: the vehicle's limits (params stage)
         self.guard = None
         self._st: dict[int, _State] = {}
 
@@ -475,6 +508,15 @@ class EchoStage:
         self._add(v, it.ref, wall, is_global, "refresh", relative or st.last_relative)
 
     # -- the echo ---------------------------------------------------------------------------
+    def _vel_max(self, v: VehicleState):
+        """The velocity limits in force for ``v`` (the params stage's model: MPC_XY_VEL_MAX,
+        MPC_Z_VEL_MAX_UP / _DN from the vehicle), None before the vehicle gave them."""
+        model = None if self.estimators is None else self.estimators.model(v.sysid)
+        if model is None:
+            return None
+        vm = model[0].get("vel_max")
+        return None if vm is None or len(vm) != 3 else tuple(vm)
+
     def period(self, v: VehicleState) -> float:
         """The controller period an echo's target may be older than its stamp: ArduCopter's
         400 Hz loop; PX4 stamps the setpoint with its publication (0; the telemetry's 1 ms
@@ -492,7 +534,7 @@ class EchoStage:
         if not v.following or v.transition is not None:
             verdict = Verdict(t, "skipped", "not following setpoints")
         else:
-            verdict = match(msg, st.history, v.autopilot, self.window, self.period(v))
+            verdict = match(msg, st.history, v.autopilot, self.window, self.period(v), vel_max=self._vel_max(v))
         self._judged(v, st, msg, verdict, wall)
         # forget what can no longer be in force (keep the newest certainly-arrived one)
         h = st.history

@@ -310,3 +310,24 @@ def test_the_daemon_registers_the_stage_and_its_rate_merge():
         assert not [s for s in guard.stages if isinstance(s, EchoStage)]
     finally:
         fwd.close()
+
+
+def test_px4_velocity_beyond_its_limits_is_flown_limited_and_matches():
+    """_positionControl limits a velocity-only setpoint (constrainXY, the vertical clamp): with
+    the vehicle's MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / _DN known, that echo is no evidence."""
+    h = hist((0.9, ref(None, (9.0, 12.0, 2.0))))
+    limited = (f32(9.0 / 15.0 * 12.0), f32(12.0 / 15.0 * 12.0), 1.5)
+    e = echo(1.0, None, limited, (0.0, 0.0, 0.0))
+    assert match(e, h, PX4, 0.1, 0.0).status == "mismatch"  # limits unknown
+    assert match(e, h, PX4, 0.1, 0.0, vel_max=(12.0, 3.0, 1.5)).status == "match"
+    e = echo(1.0, None, (limited[0] * 0.9, limited[1] * 0.9, 1.5), (0.0, 0.0, 0.0))
+    assert match(e, h, PX4, 0.1, 0.0, vel_max=(12.0, 3.0, 1.5)).status == "mismatch"
+
+
+def test_px4_stock_vehicle_velocity_setpoints_beyond_its_limits_no_mismatch():
+    """In lockstep with the mock's PX4 controller (MPC_Z_VEL_MAX_DN 1.5 m/s), a 2.5 m/s descent."""
+    ls = Lockstep("px4", None, mask=3527, trajectory=lambda t: ((0.0, 0.0, 0.0), (0.5, 0.0, 2.5), (0.0, 0.0, 0.0)))
+    ls.echo.estimators = type("E", (), {"model": staticmethod(lambda sysid: ({"vel_max": (12.0, 3.0, 1.5)}, {}))})()
+    ls.run(1.5)
+    s = ls.summary()
+    assert s["mismatched"] == 0 and s["matched"] >= 10, s
