@@ -106,7 +106,9 @@ class Candidate:
 
 @dataclass
 class Verdict:
-    """One echo judged: ``status`` "match", "mismatch" or "skipped" (``reason``)."""
+    """One echo judged: ``status`` "match", "mismatch", "timing" (it matches a setpoint the
+    guard sent, outside the window: delivered late or early, not changed) or "skipped"
+    (``reason``)."""
 
     t: float
     status: str
@@ -327,30 +329,53 @@ def match(echo, history, autopilot: Optional[int], window: float, period: float,
     for c in reversed(cands):  # the newest first: a match reports the shortest delay that explains it
         # tau: from its arrival (t_f .. t_f + window) to the controller's run (t_e - period .. t_e + 1 ms)
         tau = (max(0.0, t_e - period - c.t - window), max(0.0, t_e + STAMP + slack - c.t))
-        exp = expected_ranges(c, autopilot, tau)
-        if (autopilot == AUTOPILOT_ARDUPILOT and "velocity" in exp and c.ref is not None
-                and not echo.type_mask & VEL_BITS):
-            narrowed = narrow_tau(echo, c, tau)
-            if narrowed is not None:
-                exp = expected_ranges(c, autopilot, narrowed)
-        if not any(k in exp for k in _FIELDS):  # nothing the echo would show (an empty setpoint)
+        got = _explains(echo, c, autopilot, tau, vel_max)
+        if got is None:  # nothing the echo would show (an empty setpoint)
             continue
         compared = True
-        ex, where = _excess(echo, exp)
-        if ex > 0.0 and autopilot != AUTOPILOT_ARDUPILOT:
-            limited = px4_velocity_limited(c.ref, vel_max)
-            if limited is not None:
-                lim = Candidate(c.t, limited, c.is_global, c.source, c.relative)
-                ex2, where2 = _excess(echo, expected_ranges(lim, autopilot, tau, px4_roundings=4.0))
-                if ex2 < ex:
-                    ex, where = ex2, where2
+        ex, where = got
         if ex <= 0.0:
             return Verdict(t_e, "match", "", len(cands), 0.0, None, c.t, t_e - c.t)
         if best_field is None or (best_ex is None and not math.isinf(ex)) or (best_ex is not None and ex < best_ex):
             best_ex, best_field = (None if math.isinf(ex) else ex), where
     if not compared:
         return Verdict(t_e, "skipped", "no comparable field", len(cands))
+    # a setpoint the guard did send, but outside the window: a timing anomaly, not a changed
+    # value.  Older (delay > window): the vehicle or the link held it (a stalled process, a
+    # congested radio, a delay attack); newer (delay < 0): the vehicle's clock runs behind the
+    # guard's estimate of it (an overloaded simulator stepping in bursts)
+    h = list(history)
+    outside = [c for c in reversed(h[:start])] + [c for c in h[start:] if c.t > t_hi]
+    for c in outside:
+        if c.ref is None or c.relative:
+            continue
+        got = _explains(echo, c, autopilot, (0.0, max(0.0, abs(t_e - c.t) + window + STAMP + slack)), vel_max)
+        if got is not None and got[0] <= 0.0:
+            return Verdict(t_e, "timing", "", len(cands), best_ex, best_field, c.t, t_e - c.t)
     return Verdict(t_e, "mismatch", "", len(cands), best_ex, best_field)
+
+
+def _explains(echo, c: Candidate, autopilot: Optional[int], tau: tuple[float, float],
+              vel_max) -> Optional[tuple[float, Optional[str]]]:
+    """(excess, field) of ``echo`` against candidate ``c`` in force for tau in ``tau``; None when
+    the candidate has nothing the echo shows."""
+    exp = expected_ranges(c, autopilot, tau)
+    if (autopilot == AUTOPILOT_ARDUPILOT and "velocity" in exp and c.ref is not None
+            and not echo.type_mask & VEL_BITS):
+        narrowed = narrow_tau(echo, c, tau)
+        if narrowed is not None:
+            exp = expected_ranges(c, autopilot, narrowed)
+    if not any(k in exp for k in _FIELDS):
+        return None
+    ex, where = _excess(echo, exp)
+    if ex > 0.0 and autopilot != AUTOPILOT_ARDUPILOT:
+        limited = px4_velocity_limited(c.ref, vel_max)
+        if limited is not None:
+            lim = Candidate(c.t, limited, c.is_global, c.source, c.relative)
+            ex2, where2 = _excess(echo, expected_ranges(lim, autopilot, tau, px4_roundings=4.0))
+            if ex2 < ex:
+                ex, where = ex2, where2
+    return ex, where
 
 
 @dataclass
@@ -366,7 +391,8 @@ class _State:
     last_global: bool = False  # the GCS's last setpoint was global (its refreshes are too)
     last_relative: bool = False
     echoes: int = 0
-    counts: dict = field(default_factory=lambda: {"match": 0, "mismatch": 0, "skipped": 0})
+    counts: dict = field(default_factory=lambda: {"match": 0, "mismatch": 0, "timing": 0, "skipped": 0})
+    timing_episode: bool = False
     skipped: dict = field(default_factory=dict)
     evidence: bool = False
     run: int = 0  # matches in a row since the last mismatch
@@ -375,6 +401,7 @@ class _State:
     max_excess: float = 0.0
     delays: deque = field(default_factory=lambda: deque(maxlen=2048))
     last_t: Optional[float] = None
+    timing_delay_max: float = 0.0  # the largest |delay| of a "timing" echo (signed)
 
 
 class EchoStage:
@@ -546,7 +573,17 @@ class EchoStage:
         st.counts[vd.status] += 1
         if vd.status == "skipped":
             st.skipped[vd.reason] = st.skipped.get(vd.reason, 0) + 1
+        elif vd.status == "timing":
+            d = vd.delay or 0.0
+            if abs(d) > abs(st.timing_delay_max):
+                st.timing_delay_max = d
+            if not st.timing_episode:
+                st.timing_episode = True
+                self.guard.event("echo_timing", f"mavguard: the vehicle flies a setpoint sent {d:.2f} s before its "
+                                 f"echo, outside the {self.window:g} s window: late delivery, not a change", "warning",
+                                 v, statustext=True, reason="echo", delay=d)
         elif vd.status == "match":
+            st.timing_episode = False
             if vd.delay is not None:
                 st.delays.append(vd.delay)
             st.run += 1
@@ -583,7 +620,8 @@ class EchoStage:
         doc["echo"] = {
             "evidence": st.evidence, "rate_hz": self.rate, "measured_hz": st.meter.rate(),
             "requests": st.asks, "echoes": st.echoes, "matched": st.counts["match"],
-            "mismatched": st.counts["mismatch"], "skipped": dict(st.skipped),
+            "mismatched": st.counts["mismatch"], "timing": st.counts["timing"],
+            "timing_delay_max_s": st.timing_delay_max, "skipped": dict(st.skipped),
             "first_mismatch_t": st.first_mismatch_t, "last_mismatch_t": st.last_mismatch_t,
             "max_excess": st.max_excess, "window_s": self.window,
             "delay_ms": None if not d else {"p50": round(1000 * d[len(d) // 2], 1),

@@ -214,7 +214,7 @@ _SCHEMAS = {
         "The vehicle's echo of the setpoint it flies (POSITION_TARGET_LOCAL_NED) against what the "
         "guard sent (docs/echo.md): model-free evidence, separate from /guard/flag.",
         {
-            "status": {"type": "string", "enum": ["match", "mismatch", "skipped"]},
+            "status": {"type": "string", "enum": ["match", "mismatch", "timing", "skipped"]},
             "reason": {"type": "string", "description": "why it was not judged (skipped)"},
             "evidence": {"type": "boolean", "description": "the echo evidence of tampering is standing"},
             "excess": {"type": ["number", "null"],

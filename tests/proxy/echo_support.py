@@ -54,7 +54,7 @@ class Lockstep:
     def __init__(self, autopilot: str = "px4", plant: Optional[str] = None, *, up_steps: int = 2,
                  down_steps: int = 2, rate: float = 10.0, window: float = 0.1,
                  tamper: Optional[Callable] = None, mask: int = MASK_PVA, trajectory=circle,
-                 global_frame: Optional[int] = None):
+                 global_frame: Optional[int] = None, stall: Optional[tuple] = None):
         mode = "offboard" if autopilot == "px4" else "guided"
         self.vehicle = Vehicle(VehicleConfig(autopilot=autopilot, plant=plant, airborne=True,
                                              initial_position=(2.0, 0.0, -5.0), initial_mode=mode))
@@ -70,6 +70,7 @@ class Lockstep:
         self.up: deque = deque()  # (due step, bytes) to the vehicle
         self.down: deque = deque()  # (due step, bytes) to the guard
         self.up_steps, self.down_steps = up_steps, down_steps
+        self.stall = stall  # (from, to) vehicle s: the uplink holds every frame until ``to``
         self.tamper = tamper
         self.mask = mask
         self.trajectory = trajectory
@@ -110,7 +111,10 @@ class Lockstep:
                 if self.first_tamper_t is None:
                     self.first_tamper_t = self.t
             data = out
-        self.up.append((self.step_no + self.up_steps, data))
+        due = self.step_no + self.up_steps
+        if self.stall is not None and self.stall[0] <= self.t < self.stall[1]:
+            due = max(due, int(round(self.stall[1] / (STEP_US * 1e-6))))
+        self.up.append((due, data))
 
     def run(self, seconds: float) -> None:
         steps = int(round(seconds / (STEP_US * 1e-6)))

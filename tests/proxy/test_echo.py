@@ -90,10 +90,13 @@ def test_the_window_admits_the_previous_setpoint_and_no_older_one():
     for x in (2.0, 3.0):  # 0.95 is the newest sent before 1.0 - 0.1 ... no: 0.80 is; both later ones fit
         assert match(echo(1.0, (x, 0, -5)), h, PX4, w, 0.0).status == "match"
     assert match(echo(1.0, (1.0, 0, -5)), h, PX4, w, 0.0).status == "match"  # 0.80: the newest sure one
-    assert match(echo(1.06, (1.0, 0, -5)), h, PX4, w, 0.0).status == "mismatch"  # 0.95 has surely arrived
+    vd = match(echo(1.06, (1.0, 0, -5)), h, PX4, w, 0.0)  # 0.95 has surely arrived: 0.80 is superseded
+    assert vd.status == "timing" and vd.matched_t == 0.80  # sent, but longer ago than the window: delayed
+    assert match(echo(1.06, (1.5, 0, -5)), h, PX4, w, 0.0).status == "mismatch"  # never sent
     assert match(echo(1.06, (2.0, 0, -5)), h, PX4, w, 0.0).status == "match"
     # a setpoint the guard sends after the echo was made cannot be in force
-    assert match(echo(0.96, (3.0, 0, -5)), h, PX4, w, 0.0).status == "mismatch"
+    vd = match(echo(0.96, (3.0, 0, -5)), h, PX4, w, 0.0)
+    assert vd.status == "timing" and vd.delay < 0  # ... unless the vehicle's clock runs behind the guard's
 
 
 def test_not_judged_without_a_setpoint_before_the_window_or_with_an_unknown_target():
@@ -331,3 +334,14 @@ def test_px4_stock_vehicle_velocity_setpoints_beyond_its_limits_no_mismatch():
     ls.run(1.5)
     s = ls.summary()
     assert s["mismatched"] == 0 and s["matched"] >= 10, s
+
+
+def test_a_stalled_uplink_is_a_timing_anomaly_not_a_change():
+    """The vehicle gets no setpoint for 0.4 s (a stalled process or radio), then all of them: its
+    echoes show setpoints the guard sent longer ago than the window: "timing", a warning; no mismatch."""
+    ls = Lockstep("px4", "paper", stall=(1.5, 1.9))
+    ls.run(3.0)
+    s = ls.summary()
+    assert s["mismatched"] == 0 and s["timing"] >= 2 and 0.1 < s["timing_delay_max_s"] < 0.5, s
+    ev, = ls.events("echo_timing")
+    assert ev["severity"] == 4 and not ls.events("echo_mismatch")

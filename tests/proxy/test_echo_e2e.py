@@ -25,6 +25,9 @@ pytestmark = pytest.mark.slow
 SPEED = 5.0
 ECHO_PERIOD = 0.1  # the guard's default --echo-rate 10 Hz
 ONSET = 1.0  # paper seconds after the circle starts
+# each face's stock controller (sitl_mock.px4, sitl_mock.arducopter): the echo is theirs
+# (PX4's vehicle_local_position_setpoint, ArduCopter's moving guided target)
+PLANTS = {"px4": "px4", "ardupilot": "arducopter"}
 SCENARIO = """
 name = "echo-{kind}"
 description = "the paper's circle for 3 s; the paper's bias attack from 1 s ({kind})"
@@ -65,7 +68,7 @@ def flights(tmp_path_factory):
         t_wall = time.monotonic()
         st = start_stack(scenario=str(sc), autopilot=autopilot, speed=SPEED,
                          mode="compensate" if tampered else "monitor", work_dir=d, record=d / "g.mcap",
-                         vehicle_kwargs={"setpoint_log": str(d / "vehicle.jsonl")})
+                         vehicle_kwargs={"setpoint_log": str(d / "vehicle.jsonl"), "plant": PLANTS[autopilot]})
         try:
             res = fly_scenario(st)
         finally:
@@ -101,7 +104,8 @@ def _first_tampered_setpoint_applied(attack_log, vehicle_log) -> float:
 def _report(res) -> str:
     e = res["echo"]
     return (f"{res['autopilot']} {res['mode']} ({res['wall']:.1f} s wall): echoes {e['echoes']} at "
-            f"{e['measured_hz']} Hz, matched {e['matched']}, mismatched {e['mismatched']}, skipped {e['skipped']}, "
+            f"{e['measured_hz']} Hz, matched {e['matched']}, mismatched {e['mismatched']}, timing {e['timing']} "
+            f"(delay up to {e['timing_delay_max_s']:.3f} s), skipped {e['skipped']}, "
             f"first mismatch {e['first_mismatch_t']}, delay {e['delay_ms']} ms, max excess {e['max_excess']:.4g}")
 
 
@@ -110,6 +114,7 @@ def test_untampered_flight_has_no_echo_mismatch(flights, autopilot):
     res = flights(autopilot, False)
     print("\n" + _report(res))
     e = res["echo"]
+    # (a setpoint the loaded mock took late is "timing", a warning, not a change: docs/echo.md)
     assert e["mismatched"] == 0 and e["evidence"] is False
     assert 8.0 <= e["measured_hz"] <= 12.0  # the guard asked for 10 Hz and got it
     # most of the flight judged: about 0.8 s of lead-in before the first setpoint is in the window
@@ -133,7 +138,7 @@ def test_setpoint_tampering_is_flagged_by_the_echo_within_two_periods_and_not_be
     assert first - first_applied <= 2 * ECHO_PERIOD
     assert first - res["onset"] <= 2 * ECHO_PERIOD
     # every echo judged after the tampering reached the vehicle is a mismatch (compensating or not)
-    after = [r for r in res["echo_records"] if r["t_vehicle"] >= first and r["status"] != "skipped"]
+    after = [r for r in res["echo_records"] if r["t_vehicle"] >= first and r["status"] in ("match", "mismatch")]
     assert after and all(r["status"] == "mismatch" for r in after)
     assert any("CHANGED ON THE LINK" in str(s) for s in res["statustext"])  # the GCS was told
 
