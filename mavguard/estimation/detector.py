@@ -139,15 +139,20 @@ class Detector:
         self._gains: dict = {}
         self.reset()
 
-    def set_noise(self, sigma_p: float) -> None:
+    def set_noise(self, sigma_p: float, f_noise: float = 0.0) -> None:
         """The thresholds for position noise ``sigma_p`` (the module doc, Noise): at
-        construction, and again when the engine's estimate of the noise changes."""
+        construction, and again when the engine's estimate of the noise changes.
+        ``f_noise``: what the telemetry's noise alone puts into the filtered |F_hat|
+        (the engine's ``noise_f``, docs/theory.md 7, "F_hat's noise"): the force
+        threshold f is never below it, since a force the noise can fake is no evidence
+        of an AUD."""
         c, rate, kp_min = self.cfg, self._rate, self._kp_min
         eps = noise_threshold(c.eps, sigma_p, 1.0 / rate, c.tau)
         if c.f_eps is not None:
             f = float(c.f_eps)
         else:
             f = 0.5 * float(kp_min) * eps if kp_min is not None else 0.0
+        f = max(f, float(f_noise))
         self.thresholds = {"eps": eps,
                            "eps_x": noise_threshold(c.eps_x, sigma_p, 1.0 / rate, c.tau),
                            "r": c.r_threshold, "f": f}

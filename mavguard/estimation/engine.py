@@ -162,6 +162,7 @@ class Engine:
         if config.estimator == "lagaware":
             self.kf = [AxisModel(m.lag.wn[i], m.lag.zeta[i], config.attack_omega, config.lagaware) for i in range(3)]
         self.detector = Detector(config.detector, config.sigma_p, config.rate, float(np.min(m.kp)))
+        self._noise_S = None  # F_hat's filtered response to the telemetry's noise (noise_f), made on demand
         self.sys = StackedSystem(m, self.uio, self.interval, self.rao, self.kf)
         self.terms = ControlTerms(m.kp, m.kv)
         # the autopilot's velocity loop beyond Eq. 5 (PX4: I, D and the velocity limits;
@@ -201,6 +202,10 @@ class Engine:
         self._loop_t: Optional[float] = None  # the velocity loop's last sample (step or coast)
         self._events: list = []  # (vehicle time, setpoint) sent since the last sample
         self._reset_validity()
+        if config.sigma_p > 0 or config.sigma_v > 0:
+            self.detector.set_noise(config.sigma_p, self.noise_f(config.sigma_p, config.sigma_v))
+            if self._engages:
+                self._set_engage(config.sigma_p, config.sigma_v)
 
     def _reset_validity(self) -> None:
         self._delta = np.zeros(6)  # the interval bounds' widening (13.2)
@@ -454,8 +459,44 @@ class Engine:
             self._delta = self._delta + self.widening.jump(step)
         self._w_noise, self._n_now = w, n_now
         self.sigma_in_force = (sp, sv)
-        self.detector.set_noise(sp)
+        self.detector.set_noise(sp, self.noise_f(sp, sv))
+        if self._engages:
+            self._set_engage(sp, sv)
         self.detector.ready = True
+
+    def noise_f(self, sigma_p: float, sigma_v: float) -> float:
+        """What white telemetry noise of std ``sigma_p`` (position) and ``sigma_v``
+        (velocity) on every axis puts into the detector's filtered |F_hat|: 5 times the
+        root of the sum of its axes' variances (for three equal axes the 5 sqrt(3) times
+        the std of the module doc of detector.py, the rule of its other thresholds).
+        F_hat is linear in the telemetry, so its noise is the noise times its response
+        to a one-sample error of the measured position or velocity
+        (``noise_response``: the whole configured chain, the command the guard evaluates
+        on the noisy state, PX4's emulated D term and integrator included), low-passed
+        like F_hat in the detector: std_j = sqrt(sigma_p^2 S_p,j + sigma_v^2 S_v,j) with
+        S the sums of the squared filtered responses (docs/theory.md 7, "F_hat's noise")."""
+        if sigma_p <= 0 and sigma_v <= 0:
+            return 0.0
+        return 5.0 * math.sqrt(float(np.sum(self._noise_var(sigma_p, sigma_v))))
+
+    def _noise_var(self, sigma_p: float, sigma_v: float) -> np.ndarray:
+        """The variance per axis of the filtered F_hat under white telemetry noise
+        (``noise_f``)."""
+        if self._noise_S is None:
+            self._noise_S = noise_response(self.cfg)
+        Sp, Sv = self._noise_S
+        return sigma_p * sigma_p * Sp + sigma_v * sigma_v * Sv
+
+    def _set_engage(self, sigma_p: float, sigma_v: float) -> None:
+        """The engagement's per-axis threshold on F_ev: the configured one, never below 5
+        times the std the telemetry's noise alone gives the filtered F_hat on that axis
+        (``noise_f``): a noise excursion is no attack evidence, and engaging on it rewrites
+        legitimate setpoints."""
+        base = self.cfg.engage_threshold
+        if sigma_p <= 0 and sigma_v <= 0:
+            self._engage_at = tuple(base.tolist())
+            return
+        self._engage_at = tuple(np.maximum(base, 5.0 * np.sqrt(self._noise_var(sigma_p, sigma_v))).tolist())
 
     def rate_allowance(self, X, dt, peak, frozen: bool = False):
         """The bound on the error of the acceleration's rate, and its held size: d_rate
@@ -593,6 +634,56 @@ def spurious_response(config: EngineConfig, seconds: float = 4.0, channel: str =
         F = eng.run_log(CallLog.from_calls(calls)).F_hat
         out[:, i] = F[warm:] / amp
     return out
+
+
+_NOISE: dict = {}
+
+
+def noise_response(config: EngineConfig, seconds: float = 4.0) -> tuple:
+    """(S_p, S_v): per axis of F_hat, the sum over the three measured axes and over time
+    of the squared response of the detector-filtered F_hat to a unit error of the
+    measured position (S_p) or velocity (S_v) at one sample, sampled at the nominal rate
+    (``Engine.noise_f``).  The experiment holds a hover setpoint (position, velocity and
+    acceleration given, so that every loop of the command runs on the measured state, as
+    the GCS's do) on a vehicle at rest, with the error in the telemetry only; the chain
+    is linear there (no envelope, no model-error allowance, no compensation).  Cached
+    per configuration."""
+    from dataclasses import replace
+    m = config.model
+    key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
+           m.structure, m.kp.tobytes(), m.kv.tobytes(), m.ki.tobytes(), m.kd.tobytes(), m.kd_lp,
+           config.detector.tau, tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values()
+                                             for k, v in g.items())))
+    hit = _NOISE.get(key)
+    if hit is not None:
+        return hit
+    dt = 1.0 / config.rate
+    warm, n = int(round(1.0 / dt)), int(round(seconds / dt))
+    amp = 1e-3
+    ref = Reference.trusted(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
+    tau = config.detector.tau
+    k = 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0
+    S = []
+    for which in (0, 3):  # position, velocity
+        tot = np.zeros(3)
+        for i in range(3):
+            eng = Engine(replace(config, compensation="none", model_error=ModelError(), envelope=None,
+                                 estimate_noise=False, sigma_p=0.0, sigma_v=0.0))
+            calls = []
+            for s in range(warm + n + 1):
+                x = [0.0] * 6
+                if s == warm:
+                    x[which + i] = amp
+                calls.append((s * dt, x[:3], x[3:], ref, (0.0,) * 6))
+            # through the batch path (the same equations as step, section 12)
+            h = eng.run_log(CallLog.from_calls(calls)).F_hat[warm:] / amp
+            y = np.zeros(3)
+            for row in h:  # the detector's low-pass (detector.ema), sample by sample
+                y = y + k * (row - y)
+                tot += y * y
+        S.append(tot)
+    hit = _NOISE[key] = (S[0], S[1])
+    return hit
 
 
 def spurious_taps(config: EngineConfig, tail: float = 1e-3) -> np.ndarray:

@@ -75,7 +75,7 @@ def _attitude(acc, prev, h, g=9.80665):
     return roll, pitch, 0.0, (roll - prev[0]) / h, (pitch - prev[1]) / h, 0.0
 
 
-def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0), calm: bool = False):
+def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0), calm: bool = False, attack_max: float = 3.0):
     """A closed loop the live engine (``step``) flies, its calls recorded: a double
     integrator whose achieved acceleration lags Eq. 5 on what the guard forwarded (the
     configured lag, clipped by the envelope), plus attacks and AUDs that start and stop.
@@ -104,7 +104,7 @@ def random_flight(seed: int, cfg, n: int = 600, noise=(0.0, 0.0), calm: bool = F
         if k % 60 == 30:
             with_att = bool(rng.random() < 0.7)
         if k % 75 == 40:  # an attack starts or stops
-            attack = np.zeros(3) if attack.any() else rng.uniform(-3, 3, 3)
+            attack = np.zeros(3) if attack.any() else rng.uniform(-attack_max, attack_max, 3)
         if k % 100 == 70:  # an AUD (Eq. 16's D dd, within its bounds) starts or stops
             aud = np.zeros(6) if aud.any() else model.D @ rng.uniform(model.dd_lower, model.dd_upper)
         if calm and u > 0.975 and rng.random() > 0.1:
@@ -175,7 +175,10 @@ def _same(seq, fast):
 @pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.slow)])
 def test_batch_path_equals_step(name, seed):
     cfg, compensation = _config(name)
-    calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)))
+    # with noise, the engagement's threshold on F_hat rises to 5 sigma of F_hat's noise (3 m/s^2
+    # for the RAO at 2 cm, 5 cm/s: docs/theory.md 7): attacks up to 8 m/s^2 there still engage it
+    calls, seq = random_flight(seed, cfg, noise=NOISY.get(name, (0.0, 0.0)),
+                               attack_max=8.0 if name == "rao-ismsc-noise" else 3.0)
     res = Engine(_config(name)[0]).run_log(CallLog.from_calls(calls))
     _same(seq, res.outputs())
     # the sequence exercised what it is meant to: the flags, engagement both ways,
