@@ -62,7 +62,7 @@ from mavguard.protocol.messages import PositionTargetLocalNed
 
 from . import channels
 from .alert import echo_text
-from .autopilot import AUTOPILOT_ARDUPILOT, LOCAL_PLACEMENT, interpret
+from .autopilot import AUTOPILOT_ARDUPILOT, LOCAL_PLACEMENT, interpret, reference_holds
 from .clock import us_of
 from .guard import VEHICLE
 from .rates import RateRequest, effective_rate
@@ -89,6 +89,11 @@ GLOBAL_HORIZONTAL = 0.0056 + 0.0056 + 0.0003
 GLOBAL_VERTICAL = 0.001 + 0.005 + 0.0001
 #: time_boot_ms is truncated: the echo was made up to 1 ms after its stamp
 STAMP = 0.001
+#: vehicle s without a setpoint sent after which an echo is not judged (a stream the vehicle
+#: may have given up: PX4's COM_OF_LOSS_T is 1 s by default, and its HEARTBEAT, which says so,
+#: comes at 1 Hz; an offboard stream runs at 2 Hz or more).  Not for a target the vehicle holds
+#: without a stream (an ArduPilot goto: ``autopilot.reference_holds``)
+STOPPED = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -321,6 +326,13 @@ def match(echo, history, autopilot: Optional[int], window: float, period: float,
     if start is None:
         return Verdict(t_e, "skipped", "no setpoint known before the window")
     cands = [c for c in list(history)[start:] if c.t <= t_hi]
+    newest = cands[-1]
+    if (t_e - newest.t > STOPPED and newest.ref is not None
+            and not reference_holds(autopilot, newest.ref)):
+        # the guard has sent nothing for a while: the vehicle may have left the stream
+        # (PX4's offboard loss after COM_OF_LOSS_T, ArduCopter's GUID_TIMEOUT) before its
+        # HEARTBEAT says so
+        return Verdict(t_e, "skipped", "setpoints stopped", len(cands))
     if any(c.ref is None for c in cands):
         return Verdict(t_e, "skipped", "a target the guard cannot know", len(cands))
     if any(c.relative for c in cands):

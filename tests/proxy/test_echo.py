@@ -345,3 +345,15 @@ def test_a_stalled_uplink_is_a_timing_anomaly_not_a_change():
     assert s["mismatched"] == 0 and s["timing"] >= 2 and 0.1 < s["timing_delay_max_s"] < 0.5, s
     ev, = ls.events("echo_timing")
     assert ev["severity"] == 4 and not ls.events("echo_mismatch")
+
+
+def test_a_stream_the_guard_stopped_sending_is_not_judged():
+    """PX4 leaves OFFBOARD COM_OF_LOSS_T after the last setpoint and says so only in its next
+    HEARTBEAT: echoes more than 0.5 s after the last setpoint sent are not judged.  An ArduPilot
+    goto (a position alone) is held without a stream and stays judged."""
+    h = hist((0.8, ref((1.0, 0, -5))))
+    vd = match(echo(1.45, (7.0, 0, -5)), h, PX4, 0.1, 0.0)
+    assert vd.status == "skipped" and vd.reason == "setpoints stopped"
+    assert match(echo(1.25, (7.0, 0, -5)), h, PX4, 0.1, 0.0).status == "mismatch"
+    e = echo(3.0, (ap_round_trip(1.0), 0.0, ap_round_trip(-5.0)), mask=0x0DF8)
+    assert match(e, hist((0.8, ref((1.0, 0.0, -5.0)))), AP, 0.1, 0.0025).status == "match"
