@@ -30,21 +30,25 @@ Per echo (``match``):
   its own velocity and acceleration each loop (``p0 + v0 tau + a0 tau^2 / 2``, tau the
   time since arrival, in the range the window allows);
 * the echo matches when some candidate explains every compared field within the
-  field's resolution (``tolerance``, derived in docs/echo.md); otherwise it is a
-  mismatch, and its ``excess`` (metres, m/s or m/s^2 beyond the tolerance, of the
+  field's resolution (``tolerance``, derived in docs/echo.md); else, when a setpoint the
+  guard sent outside the window explains it, it is a timing anomaly (``timing``: sent,
+  but delivered late or the vehicle's clock behind the guard's estimate); otherwise it is
+  a mismatch, and its ``excess`` (metres, m/s or m/s^2 beyond the tolerance, of the
   candidate that comes closest) is reported.
 
 What is not judged (``skipped``, by reason): the vehicle not following setpoints (not
-armed in OFFBOARD / GUIDED, or a mode change in flight), no setpoint known in the
-window, a target the guard cannot know (ArduPilot's stop after an invalid setpoint),
-relative frames (offset and body: their placement carries the pose's noise).
+armed in OFFBOARD / GUIDED, or a mode change in flight), setpoints stopped (``STOPPED``),
+no setpoint known in the window, a target the guard cannot know (ArduPilot's stop after
+an invalid setpoint), relative frames (offset and body: their placement carries the
+pose's noise).
 
 The stage asks the vehicle for the echo at ``rate`` Hz (SET_MESSAGE_INTERVAL on both
 autopilots: ArduCopter puts POSITION_TARGET_LOCAL_NED in no stream group), asks again
 after a reboot and when the rate it gets (while following) stays below 90 %, and
 takes part in ``rates.RateMerger`` (``merge``), so a GCS's own interval request never
 lowers it.  Reports: an ``echo_mismatch`` event (CRITICAL, STATUSTEXT) when evidence
-begins, ``echo_match`` when ``clear_after`` echoes in a row match again; per vehicle
+begins, ``echo_match`` when ``clear_after`` echoes in a row match again, ``echo_timing``
+(WARNING) once per episode of timing verdicts; per vehicle
 ``echo`` in the summary and ``/guard/status``; one ``/guard/echo`` document per echo
 in the MCAP and the live view (``channels.echo``).
 """
@@ -206,6 +210,7 @@ def expected_ranges(cand: Candidate, autopilot: Optional[int], tau: tuple[float,
             out["mask"] = POS_BITS
             out["absent"] = VEL_BITS | ACC_BITS
         elif sub == "PosVelAccel":
+            # p(tau) = p0 + v0 tau + a0 tau^2 / 2, v(tau) = v0 + a0 tau   (control.cpp update_pos_vel_accel)
             pr = [_quad_range(p[i], v0[i], a0[i], lo, hi) for i in range(3)]
             vr = [sorted((v0[i] + a0[i] * lo, v0[i] + a0[i] * hi)) for i in range(3)]
             drift_p = tuple(geo[i] + loops * F32_EPS * (abs(v0[i]) + abs(a0[i]) * hi) * hi for i in range(3))
@@ -215,6 +220,7 @@ def expected_ranges(cand: Candidate, autopilot: Optional[int], tau: tuple[float,
             out["acceleration"] = (a0, a0, (0.0, 0.0, 0.0), rel)
             out["mask"] = POS_BITS | VEL_BITS | ACC_BITS
         elif sub == "VelAccel":
+            # v(tau) = v0 + a0 tau   (ModeGuided::velaccel_control_run moves the velocity target on)
             vr = [sorted((v0[i] + a0[i] * lo, v0[i] + a0[i] * hi)) for i in range(3)]
             drift_v = tuple(loops * F32_EPS * (abs(v0[i]) + abs(a0[i]) * hi) for i in range(3))
             out["velocity"] = (tuple(r[0] for r in vr), tuple(r[1] for r in vr), drift_v, rel)
@@ -267,6 +273,7 @@ def narrow_tau(echo, cand: Candidate, tau: tuple[float, float]) -> Optional[tupl
             return None
         big = max(abs(v0[i] + a * lo), abs(v0[i] + a * hi))
         tol = tolerance(big, e, 3.0) + loops * F32_EPS * (abs(v0[i]) + abs(a) * hi)
+        # |v0 + a tau - e| <= tol   =>   tau in [(e - tol - v0) / a, (e + tol - v0) / a]
         t1, t2 = (e - tol - v0[i]) / a, (e + tol - v0[i]) / a
         if t1 > t2:
             t1, t2 = t2, t1
