@@ -7,7 +7,7 @@ equation); what turns a setpoint into thrust and torques is a ``FlightController
   and the (sign-corrected) attitude law tau = -K_xi e_xi - K_w xi'.  The default, and
   the one the paper's scenarios reproduce on.
 * ``px4.Px4Controller`` -- PX4 v1.14's multicopter position, attitude and rate control.
-* ``arducopter.ArduCopterController`` -- ArduCopter's (a module of its own).
+* ``arducopter.ArduCopterController`` -- ArduCopter's (a package of its own).
 
 The controller is sampled once per plant step and held over it (zero-order hold), as
 an autopilot's loops are; it sees the true state (no estimator).

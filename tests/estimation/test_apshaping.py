@@ -1,5 +1,5 @@
 """ArduCopter GUIDED's shaped target (mavguard/estimation/apshaping.py, docs/theory.md section 16)
-against the mock's ArduCopter (sitl_mock/arducopter.py, written separately from ArduPilot's
+against the mock's ArduCopter (sitl_mock/arducopter/, written separately from ArduPilot's
 sources): the mock flies its rigid body at 500 Hz; the guard's shaper is stepped at 50 Hz
 on the same setpoint and the flown state, and its target (pos_target, vel_desired,
 accel_desired) is compared with the mock's at every sample.
