@@ -357,3 +357,23 @@ def test_a_stream_the_guard_stopped_sending_is_not_judged():
     assert match(echo(1.25, (7.0, 0, -5)), h, PX4, 0.1, 0.0).status == "mismatch"
     e = echo(3.0, (ap_round_trip(1.0), 0.0, ap_round_trip(-5.0)), mask=0x0DF8)
     assert match(e, hist((0.8, ref((1.0, 0.0, -5.0)))), AP, 0.1, 0.0025).status == "match"
+
+
+def test_the_status_line_says_the_echo_apart_from_the_flag():
+    from mavguard.proxy.status import StatusStage
+
+    class NoEstimators:
+        def get(self, sysid):
+            return None
+
+    ls = Lockstep("px4", "paper", tamper=shift_position(0.05, 1.0))
+    lines = []
+    status = StatusStage(NoEstimators(), 1.0, write=lines.append)
+    status.attach(ls.guard)
+    ls.guard.connect(lambda: None, dict)
+    ls.run(0.8)
+    doc = status.emit()
+    ls.run(0.6)
+    status.emit()
+    assert "| echo ok 6/6 |" in lines[0] and "| echo MISMATCH |" in lines[1]
+    assert doc["vehicles"]["1"]["echo"]["matched"] == 6  # /guard/status carries the stage's entry
