@@ -47,8 +47,10 @@ autopilots: ArduCopter puts POSITION_TARGET_LOCAL_NED in no stream group), asks 
 after a reboot and when the rate it gets (while following) stays below 90 %, and
 takes part in ``rates.RateMerger`` (``merge``), so a GCS's own interval request never
 lowers it.  Reports: an ``echo_mismatch`` event (CRITICAL, STATUSTEXT) when evidence
-begins, ``echo_match`` when ``clear_after`` echoes in a row match again, ``echo_timing``
-(WARNING) once per episode of timing verdicts; per vehicle
+begins, ``echo_match`` when ``clear_after`` echoes in a row match again, ``echo_withdrawn``
+when a HEARTBEAT shows the vehicle left its setpoint mode within a second of the evidence's
+start (its own mode change), ``echo_timing`` (WARNING) once per episode of timing verdicts;
+per vehicle
 ``echo`` in the summary and ``/guard/status``; one ``/guard/echo`` document per echo
 in the MCAP and the live view (``channels.echo``).
 """
@@ -98,6 +100,10 @@ STAMP = 0.001
 #: comes at 1 Hz; an offboard stream runs at 2 Hz or more).  Not for a target the vehicle holds
 #: without a stream (an ArduPilot goto: ``autopilot.reference_holds``)
 STOPPED = 0.5
+#: vehicle s: evidence that began at most this long before a HEARTBEAT showing the vehicle out
+#: of its setpoint mode is the mode change's (one HEARTBEAT period of PX4 and ArduPilot, 1 s,
+#: plus the downlink's and the echo period's share)
+WITHDRAW_WITHIN = 1.2
 
 
 @dataclass(frozen=True, slots=True)
@@ -421,6 +427,8 @@ class _State:
     delays: deque = field(default_factory=lambda: deque(maxlen=2048))
     last_t: Optional[float] = None
     timing_delay_max: float = 0.0  # the largest |delay| of a "timing" echo (signed)
+    episode_t: Optional[float] = None  # echo stamp at which the standing evidence began
+    withdrawn: int = 0  # evidence episodes a mode change of the vehicle's own explained
 
 
 class EchoStage:
@@ -472,6 +480,17 @@ class EchoStage:
         st = self._state(v)
         if self.request and st.asked_at is None:
             self._ask(v, wall, "first heartbeat" if st.asks == 0 else "after reboot")
+        # A mode the vehicle took itself (an RC switch, a failsafe) shows in its 1 Hz HEARTBEAT
+        # only: echoes of the new mode's target before it look like a changed setpoint.  Evidence
+        # that began within one HEARTBEAT period (and a margin) before a HEARTBEAT showing the
+        # vehicle out of its setpoint mode is withdrawn, and said so; older evidence stands.
+        if st.evidence and not v.following and st.episode_t is not None and v.clock.t is not None:
+            if v.clock.t - st.episode_t <= WITHDRAW_WITHIN:
+                st.evidence = False
+                st.withdrawn += 1
+                self.guard.event("echo_withdrawn", f"mavguard: echo mismatch since {st.episode_t:.2f} s explained: "
+                                 f"the vehicle left its setpoint mode ({v.mode})", "notice", v, statustext=True,
+                                 reason="echo", since=st.episode_t, mode=v.mode)
 
     def reboot(self, v: VehicleState) -> None:
         st = self._state(v)
@@ -619,6 +638,7 @@ class EchoStage:
                 st.first_mismatch_t = vd.t
             if not st.evidence:
                 st.evidence = True
+                st.episode_t = vd.t
                 self.guard.event("echo_mismatch", echo_text(True, vd.excess, vd.field), "critical", v,
                                  statustext=True, reason="echo", excess=vd.excess, field=vd.field,
                                  echo_t=vd.t)
@@ -642,6 +662,7 @@ class EchoStage:
             "mismatched": st.counts["mismatch"], "timing": st.counts["timing"],
             "timing_delay_max_s": st.timing_delay_max, "skipped": dict(st.skipped),
             "first_mismatch_t": st.first_mismatch_t, "last_mismatch_t": st.last_mismatch_t,
+            "withdrawn": st.withdrawn,
             "max_excess": st.max_excess, "window_s": self.window,
             "delay_ms": None if not d else {"p50": round(1000 * d[len(d) // 2], 1),
                                             "max": round(1000 * d[-1], 1)},

@@ -377,3 +377,19 @@ def test_the_status_line_says_the_echo_apart_from_the_flag():
     status.emit()
     assert "| echo ok 6/6 |" in lines[0] and "| echo MISMATCH |" in lines[1]
     assert doc["vehicles"]["1"]["echo"]["matched"] == 6  # /guard/status carries the stage's entry
+
+
+def test_a_mode_change_of_the_vehicles_own_withdraws_the_evidence_it_caused():
+    """PX4 takes HOLD itself (an RC switch) while the GCS streams: its echoes are the hold point
+    until the HEARTBEAT says so; that evidence is withdrawn then, and said so."""
+    ls = Lockstep("px4", "paper")
+    ls.run(1.55)
+    v = ls.vehicle
+    v.request_mode("hold")  # the vehicle's own decision, no command on the link
+    ls.run(1.5)
+    s = ls.summary()
+    ev = ls.events("echo_mismatch")
+    wd = ls.events("echo_withdrawn")
+    assert len(ev) == 1 and len(wd) == 1 and s["withdrawn"] == 1 and s["evidence"] is False, s
+    assert wd[0]["mode"] == "auto.loiter" and 1.55 <= wd[0]["since"] <= 1.7
+    assert s["skipped"].get("not following setpoints", 0) >= 5  # judged no more once the HEARTBEAT said so
