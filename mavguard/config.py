@@ -149,6 +149,19 @@ class CompensationSection:
     latency: float = 0.0
     noise_k: float = 4.0
     accel_allowance: list = field(default_factory=lambda: [0.05, 0.05, 0.05])
+    # on a vehicle whose controller structure the guard does not model (UNMODELLED): "monitor"
+    # (detect and alert, never rewrite) or "compensate" (rewrite anyway)
+    unmodelled: str = "monitor"
+
+
+#: controller structures the guard's model does not follow closely enough to correct on:
+#: ArduCopter GUIDED shapes its target (AC_PosControl) and closes velocity and vertical
+#: acceleration loops with integrators that Eq. 5 alone does not have (docs/theory.md, 16).
+#: Measured on the stock ArduCopter mock, ``mavguard evaluate --suite legit --flights 3
+#: --vehicle arducopter``: every flight raised a false attack flag when it entered GUIDED,
+#: and compensating on it drove the vehicle 36-322 m from the GCS's reference (monitor:
+#: at most 8.5 m, in the position steps themselves)
+UNMODELLED = frozenset(("ardupilot",))
 
 
 @dataclass
@@ -500,6 +513,8 @@ class GuardConfig:
         if c.rho < 0 or (c.phi is not None and c.phi <= 0) or c.u_max <= 0:
             raise ConfigError("compensation needs rho >= 0, phi > 0 and u_max > 0")
         c.accel_allowance = _vec(c.accel_allowance, 3, "compensation.accel_allowance")
+        if c.unmodelled not in ("monitor", "compensate"):
+            raise ConfigError(f"compensation.unmodelled must be 'monitor' or 'compensate', got {c.unmodelled!r}")
         sg = self.signing
         for k in ("key_file", "state_file"):
             if getattr(sg, k) is not None and not (isinstance(getattr(sg, k), str) and getattr(sg, k)):
@@ -577,14 +592,28 @@ class GuardConfig:
             bw = min(bw, 0.25 * min(lagged))
         return bw
 
+    def compensation_withheld(self) -> Optional[str]:
+        """Why the guard does not compensate on this vehicle model (None: it does): its
+        controller structure is one the guard does not model (``UNMODELLED``) and
+        ``compensation.unmodelled`` is "monitor"."""
+        s = self.vehicle.structure
+        if s in UNMODELLED and self.compensation.unmodelled == "monitor":
+            return f"compensation off: {s} controller not modelled, detecting only"
+        return None
+
     def engine_config(self, gains: dict, compensation: Optional[str] = None) -> EngineConfig:
-        """The estimation chain's configuration, with these LMI gains."""
+        """The estimation chain's configuration, with these LMI gains.  ``compensation``
+        (default the file's mode) is "none" on a vehicle model the guard does not
+        compensate on (``compensation_withheld``)."""
         t, c, e = self.telemetry, self.compensation, self.estimator
         g = dict(gains)
         model = self.vehicle_model()
         phi = c.phi if c.phi is not None else (c.rho / self.sliding_bandwidth() if c.rho > 0 else 1.0)
+        mode = compensation or c.mode
+        if mode != "none" and self.compensation_withheld() is not None:
+            mode = "none"
         return EngineConfig(model=model, gains=g, detector=self.detector,
-                            compensation=compensation or c.mode, estimator=e.kind,
+                            compensation=mode, estimator=e.kind,
                             lagaware=self.lag_aware_design(), attack_omega=e.attack_omega,
                             delivery=c.delivery, rho=c.rho, phi=phi, u_max=c.u_max,
                             latency=c.latency, rate=t.rate, sigma_p=t.sigma_p, sigma_v=t.sigma_v,

@@ -134,6 +134,7 @@ class _Read:
     scheduled: bool = False
     rejected: dict = field(default_factory=dict)  # key -> why the vehicle's value was not used
     in_force: Optional[dict] = None  # the [vehicle] values handed to the detect stage last
+    withheld_said: bool = False  # the "compensation off on this controller" warning was given
 
 
 class ParamsStage:
@@ -339,6 +340,11 @@ class ParamsStage:
             self.guard.event("model", f"vehicle model: {vehicle['structure']}, "
                              f"{sum(1 for s in sources.values() if s.startswith('vehicle'))} values from the "
                              f"vehicle", "info", v, structure=vehicle["structure"], model=fields_, how=how)
+            withheld = self.cfg.with_vehicle(values).compensation_withheld()
+            if withheld is not None and self.estimators.mode == "compensate" and not r.withheld_said:
+                r.withheld_said = True
+                self.guard.event("compensation_withheld", f"mavguard: {withheld}"[:150], "warning", v,
+                                 statustext=True, structure=vehicle["structure"])
 
     def _usable(self, v: VehicleState, r: _Read, values: dict, sources: dict) -> tuple[dict, dict]:
         """Drop vehicle values the configuration rejects (a gain of 0, a hover thrust above the

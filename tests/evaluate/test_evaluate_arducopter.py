@@ -41,3 +41,25 @@ def test_arducopter_legit_flight_takes_off_flies_a_maneuver_and_lands():
     assert res["tracking"]["hover"]["max_m"] < 0.3  # the step's end reached and held
     assert math.dist(vehicle.true_state.position[:2], gcs.anchor[:2]) < 0.3
     assert vehicle.on_ground and not vehicle.armed and res["mock"]["mode_last"] == "land"
+
+
+def test_compensation_is_withheld_on_the_unmodelled_arducopter_controller():
+    """The guard does not model ArduCopter GUIDED's controller (config.UNMODELLED): in
+    compensate mode it detects and alerts but never rewrites, and says so once."""
+    import pytest
+
+    from mavguard.config import ConfigError, GuardConfig
+    from mavguard.paths import shipped
+
+    cfg = GuardConfig.load(str(shipped("guard.toml")))
+    assert cfg.compensation_withheld() is None  # the paper's structure until the vehicle speaks
+    assert "ardupilot" in cfg.with_vehicle({"structure": "ardupilot"}).compensation_withheld()
+    assert cfg.with_vehicle({"structure": "px4"}).compensation_withheld() is None
+    opt_in = cfg.updated("compensation", unmodelled="compensate")
+    assert opt_in.with_vehicle({"structure": "ardupilot"}).compensation_withheld() is None
+    with pytest.raises(ConfigError, match="unmodelled"):
+        cfg.updated("compensation", unmodelled="maybe")
+    res = fly(_short_arducopter_flight(), mode="compensate", max_extra=20.0).result
+    assert res["end"] == "landed"
+    assert res["rewritten_setpoints"] == 0 and res["guard_setpoints"] == 0
+    assert res["events"].get("compensation_withheld") == 1
