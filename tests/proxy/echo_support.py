@@ -147,38 +147,30 @@ class Lockstep:
         return [e for e in self.collected.events if e["event"] == kind]
 
 
-def shift_position(delta: float, onset: float):
-    """A tamper: SET_POSITION_TARGET_LOCAL_NED's x moved by ``delta`` from ``onset`` (vehicle s),
-    re-packed with a valid CRC, as the in-path attacker does."""
+def _shift(msgid: int, field: str, delta, onset: float):
+    """A tamper: ``field`` of every ``msgid`` setpoint moved by ``delta`` from ``onset``
+    (vehicle s), re-packed with a valid CRC, as the in-path attacker does."""
     mav = M.MAVLink(None)
 
     def tamper(ls: Lockstep, data: bytes) -> bytes:
         if ls.t < onset:
             return data
         msg = mav.parse_char(data)
-        if msg is None or msg.get_msgId() != M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+        if msg is None or msg.get_msgId() != msgid:
             return data
-        msg.x += delta
+        setattr(msg, field, getattr(msg, field) + delta)
         out = M.MAVLink(None, msg.get_srcSystem(), msg.get_srcComponent())
         out.seq = msg.get_seq()
         return bytes(msg.pack(out))
 
     return tamper
+
+
+def shift_position(delta: float, onset: float):
+    """SET_POSITION_TARGET_LOCAL_NED's x moved by ``delta`` m from ``onset``."""
+    return _shift(M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, "x", delta, onset)
 
 
 def shift_latitude(units: int, onset: float):
-    """A tamper: SET_POSITION_TARGET_GLOBAL_INT's lat_int moved by ``units`` x 1e-7 deg from ``onset``."""
-    mav = M.MAVLink(None)
-
-    def tamper(ls: Lockstep, data: bytes) -> bytes:
-        if ls.t < onset:
-            return data
-        msg = mav.parse_char(data)
-        if msg is None or msg.get_msgId() != M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT:
-            return data
-        msg.lat_int += units
-        out = M.MAVLink(None, msg.get_srcSystem(), msg.get_srcComponent())
-        out.seq = msg.get_seq()
-        return bytes(msg.pack(out))
-
-    return tamper
+    """SET_POSITION_TARGET_GLOBAL_INT's lat_int moved by ``units`` x 1e-7 deg from ``onset``."""
+    return _shift(M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT, "lat_int", units, onset)
