@@ -200,6 +200,10 @@ class Engine:
         self._terms_prev = None  # and its terms of Eq. 5
         self.fwd: Optional[Reference] = None  # the setpoint in force at the vehicle (forwarded())
         self._loop_t: Optional[float] = None  # the velocity loop's last sample (step or coast)
+        # the setpoints as the vehicle's loop gets them, by arrival (15.3a): the one in force
+        # at its last sample and those sent since
+        self._loop_ref: Optional[Reference] = None
+        self._loop_events: list = []
         self._events: list = []  # (vehicle time, setpoint) sent since the last sample
         self._reset_validity()
         if config.sigma_p > 0 or config.sigma_v > 0:
@@ -293,6 +297,8 @@ class Engine:
         """
         te = float(t) if t is not None else (self.t if self.t is not None else -math.inf)
         self._events.append((te, fwd))
+        if self.loop is not None:
+            self._loop_events.append((te, fwd))
 
     def _in_force(self, t_mid: float) -> Optional[Reference]:
         """Take the setpoints sent up to ``t_mid`` off the queue: the latest is in force."""
@@ -336,7 +342,7 @@ class Engine:
             fwd = self._in_force(self.t + 0.5 * dt)
             ft = None if fwd is None else self.terms.of(fwd)
             c0 = None if loop is None else loop.c
-            c = None if loop is None else loop.step(dt, x, in_force_or(ft, rt))
+            c = None if loop is None else self._loop_resume(t, x, in_force_or(ft, rt))
         self._loop_t = t
         u_0 = self._command(x, rt, c)  # what the GCS's setpoint commands   (5), (15.1)
         env = self.cfg.envelope
@@ -353,9 +359,17 @@ class Engine:
             w0 = self._w
             w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
             self._excess, self._clamp_z = None, 0.0
-            u_fwd = self._expected(x, in_force_or(ft, rt), c)
+            tf = in_force_or(ft, rt)
+            u_fwd = self._expected(x, tf, c)
             if loop is not None:
-                loop.anti_windup(dt, u_fwd, self._clamp_z)
+                # PX4's anti-windup acts on the setpoint its loop has at the sample, which
+                # may have arrived after the step's middle (15.3a)
+                lt = loop.terms_last
+                if lt is not None and lt is not tf:
+                    self._clamp_z = 0.0
+                    loop.anti_windup(dt, self._expected(x, lt, c), self._clamp_z)
+                else:
+                    loop.anti_windup(dt, u_fwd, self._clamp_z)
             w = np.concatenate((x, u_fwd, u_0, _ONE))
             X = self.X = self.sys.advance(self.X, dt, w0, w, attitude)
         self.t = t
@@ -406,8 +420,34 @@ class Engine:
         started again (``VelocityLoop.start``: the integrator kept)."""
         lt = self._loop_t
         if lt is not None and 0.0 < t - lt <= self.cfg.max_gap:
-            return self.loop.step(t - lt, x, terms)
-        return self.loop.start(x, terms)
+            start, changes = self._loop_changes(lt, t)
+            return self.loop.step(t - lt, x, terms if start is None else start, changes)
+        start, _ = self._loop_changes(t, t)  # every setpoint arrived by now: the latest is in force
+        return self.loop.start(x, terms if start is None else start)
+
+    def _loop_changes(self, t0: float, t: float) -> tuple:
+        """The setpoints the vehicle's loop flew between its samples at ``t0`` and ``t``:
+        the terms of the one in force at ``t0`` (None: no setpoint reported yet) and the
+        changes within the step as (fraction of the step, terms), in order.  A setpoint
+        reaches the vehicle when it was sent (its report's time) plus the configured
+        latency; PX4 integrates its error from then on (15.3a), where the observers take
+        the one sent before the middle of the step for the whole step."""
+        ref0, keep, changes, last = self._loop_ref, [], [], None
+        lat, h = self.cfg.latency, t - t0
+        late = t + self.cfg.max_gap
+        of = self.terms.of
+        for te, f in self._loop_events:  # in the order sent
+            ta = te + lat
+            if ta <= t0 and not changes:
+                ref0 = f
+            elif ta < t:
+                changes.append((max((ta - t0) / h, 0.0), of(f)))
+                last = f
+            elif ta <= late:
+                keep.append((te, f))
+        self._loop_events = keep
+        self._loop_ref = last if changes else ref0
+        return (None if ref0 is None else of(ref0)), changes
 
     def coast(self, t: float, p, v) -> None:
         """A telemetry sample while the estimator is paused and the vehicle still flies

@@ -82,7 +82,11 @@ class VelocityLoop:
         self.vd = np.zeros(3)
         self.c = np.zeros(3)
         self._v: Optional[np.ndarray] = None
+        self._x: Optional[np.ndarray] = None
         self._e: Optional[np.ndarray] = None
+        self._frac, self._arrived = 1.0, False
+        self._darw = np.zeros(3)  # the anti-windup's correction of the error at the last sample
+        self.terms_last = None
         self.on_last = np.ones(3)
 
     def alpha(self, h: float) -> float:
@@ -160,6 +164,8 @@ class VelocityLoop:
         self.reset()
         self.I = I
         self._v = x[3:].copy()
+        self._x, self._frac, self._darw, self._arrived = x.copy(), 1.0, np.zeros(3), False
+        self.terms_last = terms
         self._e = self.error(x, terms)
         on = self.on_last = self.on(terms)
         if on[0] == 0 and on[1] == 0:
@@ -167,21 +173,46 @@ class VelocityLoop:
         self.c = self.I * on
         return self.c
 
-    def step(self, h: float, x: np.ndarray, terms: tuple) -> np.ndarray:
+    def step(self, h: float, x: np.ndarray, terms: tuple, changes=()) -> np.ndarray:
         """Advance (15.2), (15.3) over a step of ``h`` to sample ``x`` with the setpoint in
-        force ``terms``; returns c of (15.1) at the sample."""
+        force ``terms``; returns c of (15.1) at the sample.
+
+        ``changes``: the setpoints that reached the vehicle during the step, as (s, terms)
+        with s in (0, 1) the fraction of the step at which each arrived, in order; then
+        ``terms`` is the one in force over the first part (since the last sample) and the
+        last change's over the rest.  The vehicle's integrator integrates each setpoint's
+        error from when it arrived (15.3a): the trapezoid is taken per part, on the state
+        interpolated linearly between the samples."""
         a = self.alpha(h)
         v = x[3:]
         # v'_f,k = a v'_f,k-1 + (1 - a) (v_k - v_k-1) / h   (15.2)
         self.vd = filtered_derivative_step(self.vd, a, self._v, v, h)
+        I = self.I
+        if changes:
+            x0, s0, e0, T = self._x, 0.0, self._e, terms
+            for s1, T1 in changes:
+                xs = x0 + s1 * (x - x0)
+                on = self.on(T)
+                I = I + self.ki * (0.5 * h * (s1 - s0)) * (e0 + self.error(xs, T) + self._darw) * on
+                if on[0] == 0 and on[1] == 0:
+                    I[0] = I[1] = 0.0  # resetIntegralXY
+                s0, T = s1, T1
+                # the new setpoint's error from its arrival, with the anti-windup's last
+                # correction (PX4 corrects at every cycle; the deficit is taken as continuous)
+                e0 = self.error(xs, T) + self._darw
+            terms, frac, e_start = T, 1.0 - s0, e0
+        else:
+            frac, e_start = 1.0, self._e
         e = self.error(x, terms)
         on = self.on(terms)
         # I_k = I_k-1 + ki h (e_k-1 + e_k) / 2   (15.3), held where the loop does not run
-        I = self.I + self.ki * (0.5 * h) * (self._e + e) * on
+        I = I + self.ki * (0.5 * h * frac) * (e_start + e) * on
         if on[0] == 0 and on[1] == 0:
             I[0] = I[1] = 0.0  # resetIntegralXY
         I[2] = min(max(I[2], -GRAVITY), GRAVITY)
         self.I, self._v, self._e, self.on_last = I, v.copy(), e, on
+        self._x, self._frac, self._arrived = x.copy(), frac, bool(changes)
+        self.terms_last = terms  # the setpoint in force at the vehicle at the sample
         self.c = (I - self.kd * self.vd) * on
         return self.c
 
@@ -206,12 +237,17 @@ class VelocityLoop:
             e[:2] = e[:2] - (2.0 / self.kv[:2]) * (d[:2] - produced[:2])
         if (s_z > 0.0 and e[2] >= 0.0) or (s_z < 0.0 and e[2] <= 0.0):
             e[2] = 0.0
-        if (e == self._e).all():
+        d_new = e - self._e
+        # the step's half of (15.3) taken with the corrected error (of its last part, 15.3a);
+        # where that part began with a setpoint's arrival, its start too takes this
+        # correction instead of the last one (the new demand's deficit holds from then on)
+        w = self.ki * (0.5 * h * self._frac) * self.on_last
+        dI = w * d_new + (w * (d_new - self._darw) if self._arrived else 0.0)
+        self._darw, self._e = d_new, e
+        if not np.any(dI):
             return
-        # the step's half of (15.3) taken with the corrected error
-        self.I = self.I + self.ki * (0.5 * h) * (e - self._e) * self.on_last
+        self.I = self.I + dI
         self.I[2] = min(max(self.I[2], -GRAVITY), GRAVITY)
-        self._e = e
         self.c = (self.I - self.kd * self.vd) * self.on_last
 
 

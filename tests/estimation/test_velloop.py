@@ -194,3 +194,56 @@ def test_a_pause_coasts_the_integrator_and_the_batch_path_makes_the_same_calls()
     batch = make().run_log(log)
     assert np.allclose(batch.F_hat, np.array([o.F_hat for o in outs]), atol=1e-9, rtol=0)
     assert list(batch.flag) == [o.flag for o in outs]
+
+
+def _ramp_drift(pieces: bool, rate: float = 19.0, phase: float = 0.013, speed: float = 1.0, seconds: float = 8.0):
+    """The mock's PX4 following a position ramp (1 s of hover, then ``speed`` m/s for 4 s,
+    then a hold) whose setpoints come at ``rate`` Hz, off the 50 Hz telemetry grid; the
+    guard's loop stepped at 50 Hz on the true state, given each setpoint with the time it
+    arrived (``pieces``, 15.3a) or the one sent before the step's middle for the whole
+    step.  Returns the largest |I_guard - I_vehicle| on x."""
+    plant = make_plant("px4", None, position=(0.0, 0.0, -5.0), yaw=0.0)
+    ctl = plant.controller
+    model = _px4_model(ctl.param_values())
+    loop, terms = VelocityLoop.of(model, model.kd_lp), ControlTerms(model.kp, model.kv)
+    of = lambda s: terms.of(Reference(s.position, s.velocity, s.acceleration))  # noqa: E731
+    dt, k, sent, nxt, last, worst = 0.002, 0, [], phase, None, 0.0
+    while k * dt < seconds:
+        t = k * dt
+        if t >= nxt - 1e-9:
+            tt = max(0.0, t - 1.0)
+            sp = Setpoint(position=(speed * min(tt, 4.0), 0.0, -5.0),
+                          velocity=(speed if 0.0 < tt < 4.0 else 0.0, 0.0, 0.0), acceleration=(0.0, 0.0, 0.0))
+            plant.set_setpoint(sp)
+            sent.append((t, sp))
+            nxt += 1.0 / rate
+        plant.step(dt)
+        k += 1
+        if k % 10:
+            continue
+        ts = k * dt
+        st = plant.state
+        x = np.array(list(st.position) + list(st.velocity))
+        if last is None:
+            loop.start(x, of(sent[-1][1]))
+        elif pieces:
+            before = [s for (u, s) in sent if u <= last + 1e-9][-1]
+            changes = [((u - last) / (ts - last), of(s)) for (u, s) in sent if last + 1e-9 < u < ts - 1e-9]
+            loop.step(ts - last, x, of(before), changes)
+        else:
+            mid = last + 0.5 * (ts - last)
+            loop.step(ts - last, x, of([s for (u, s) in sent if u <= mid][-1]))
+        last = ts
+        worst = max(worst, abs(loop.I[0] - ctl.velocity_integral[0]))
+    return worst
+
+
+@pytest.mark.parametrize("rate, phase", [(19.0, 0.013), (23.0, 0.007), (37.0, 0.011)])
+def test_the_integrator_takes_each_setpoint_from_its_arrival(rate, phase):
+    """15.3a: a setpoint that arrives within a step is integrated from its arrival.  The
+    step's middle rule (the observers') leaves the integrator half a step of each change
+    short on average, which a moving setpoint accumulates into a drift."""
+    with_pieces = _ramp_drift(True, rate, phase)
+    middle = _ramp_drift(False, rate, phase)
+    assert with_pieces < 0.005
+    assert middle > 2.0 * with_pieces
