@@ -1,4 +1,4 @@
-"""PX4's thrust vector and its saturation in the guard's envelope (docs/theory.md 15.5):
+"""PX4's thrust vector and its saturation in the guard's envelope (docs/theory.md 15.6):
 the acceleration the envelope says the vehicle produces of a demand is what the mock's
 stock PX4 controller (sitl_mock/px4.py, PositionControl::_accelerationControl and
 _velocityControl) makes of it, the tilt limit, the minimum thrust, the vertical priority
