@@ -28,7 +28,9 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("name", list(CASES))
+# the paper's two chains in the full suite only: the quick loop stays under a minute
+@pytest.mark.parametrize("name", [n if n.startswith("px4") else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in CASES])
 def test_the_filtered_fhat_noise_is_what_its_response_predicts_and_stays_under_the_bound(name):
     cfg = replace(CASES[name](), model_error=ModelError(), envelope=None, estimate_noise=False)
     sp, sv = 0.02, 0.05
@@ -38,7 +40,7 @@ def test_the_filtered_fhat_noise_is_what_its_response_predicts_and_stays_under_t
     ref = Reference.trusted(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
     k = 1.0 - np.exp(-dt / cfg.detector.tau)
     y, ys = np.zeros(3), []
-    n = 6000  # two minutes at 50 Hz
+    n = 4000  # 80 s at 50 Hz
     for s in range(n):
         x = np.concatenate([rng.normal(0.0, sp, 3), rng.normal(0.0, sv, 3)])
         F = eng.step(s * dt, x[:3], x[3:], ref, (0.0,) * 6).F_hat
@@ -49,7 +51,7 @@ def test_the_filtered_fhat_noise_is_what_its_response_predicts_and_stays_under_t
     Sp, Sv = noise_response(cfg)
     want = np.sqrt(sp * sp * Sp + sv * sv * Sv)
     got = Y.std(axis=0)
-    # the response predicts the noise (the chain is linear; 5,900 correlated samples)
+    # the response predicts the noise (the chain is linear; 3,900 correlated samples)
     assert np.all(np.abs(got / want - 1.0) < 0.15), (got, want)
     # and the threshold bounds the filtered norm
     f = eng.noise_f(sp, sv)

@@ -238,7 +238,9 @@ def _ramp_drift(pieces: bool, rate: float = 19.0, phase: float = 0.013, speed: f
     return worst
 
 
-@pytest.mark.parametrize("rate, phase", [(19.0, 0.013), (23.0, 0.007), (37.0, 0.011)])
+# two of the three in the full suite only: the quick loop stays under a minute
+@pytest.mark.parametrize("rate, phase", [(19.0, 0.013), pytest.param(23.0, 0.007, marks=pytest.mark.slow),
+                                         pytest.param(37.0, 0.011, marks=pytest.mark.slow)])
 def test_the_integrator_takes_each_setpoint_from_its_arrival(rate, phase):
     """15.3a: a setpoint that arrives within a step is integrated from its arrival.  The
     step's middle rule (the observers') leaves the integrator half a step of each change
