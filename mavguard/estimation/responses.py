@@ -1,0 +1,145 @@
+"""The chain's responses to a unit pulse, measured by running it: F_hat's response to an
+error the model does not predict (h of 13.3, ``spurious_response``, and its taps,
+``spurious_taps``) and the detector-filtered F_hat's response to one sample of telemetry
+error (``noise_response``, section 7).  Each runs engines of the configuration (the class
+is passed in, ``engine``: this module does not import engine.py, which calls it) through
+the batch path, and is cached per configuration.  ``engine.spurious_response`` ... are the
+public forms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .calllog import CallLog
+from .model import Reference
+from .validity import ModelError
+
+
+_SPURIOUS: dict = {}
+
+
+def spurious_response(engine, config, seconds: float = 4.0, channel: str = "accel") -> np.ndarray:
+    """h of (13.3): F_hat's response to an error the model does not predict, sampled at
+    the nominal rate: h[k, i, j] is F_hat_j k samples after a unit error on axis i at one
+    sample.  The filter sees the error only at its samples: as ATTITUDE's tilt
+    (a = g tan(tilt)) and, integrated, in position and velocity (``channel`` "accel",
+    the error a first-order hold of its samples, a unit hat here), or as ATTITUDE's body
+    rates (``channel`` "rate": an error of the acceleration's rate, at one sample).  Any
+    error is a sum of such pulses, one per sample, so by linearity F_hat's spurious part
+    is the convolution of the pulses' sizes with h (13.3).
+
+    The chain is linear in its inputs, so the response does not depend on the command:
+    the experiment flies open loop (an acceleration-only setpoint of zero, u = 0) from
+    rest.
+    """
+    from dataclasses import replace
+    dt = 1.0 / config.rate
+    warm, n = int(round(1.0 / dt)), int(round(seconds / dt))
+    amp = 1e-3  # small enough that tan(tilt) = tilt to 1e-7
+    ref = Reference(acceleration=np.zeros(3))
+    g = 9.80665
+    out = np.zeros((n + 1, 3, 3))
+    for i in range(3):
+        eng = engine(replace(config, compensation="none", model_error=ModelError(), envelope=None,
+                             estimate_noise=False))
+        calls = []
+        for k in range(warm + n + 1):
+            q = k - warm  # the pulse's sample
+            e = amp if q == 0 else 0.0
+            pos, vel = np.zeros(3), np.zeros(3)
+            att = [0.0] * 6
+            if channel == "rate":
+                # an error of the acceleration's rate: body rates (q = pitch', p = roll')
+                if i == 0:
+                    att[4] = -e / g
+                elif i == 1:
+                    att[3] = e / g
+            else:
+                # the hat from sample q - 1 to q + 1, integrated exactly
+                if q > 0:
+                    vel[i] = amp * dt
+                    pos[i] = amp * dt * (q * dt)
+                elif q == 0:
+                    vel[i] = 0.5 * amp * dt
+                    pos[i] = amp * dt * dt / 6.0
+                if i == 0:
+                    att[1] = -math.atan(e / g)
+                elif i == 1:
+                    att[0] = math.atan(e / g)
+            calls.append((k * dt, pos, vel, ref, tuple(att)))
+        # the experiment through the batch path (the same equations as step, section 12)
+        F = eng.run_log(CallLog.from_calls(calls)).F_hat
+        out[:, i] = F[warm:] / amp
+    return out
+
+
+_NOISE: dict = {}
+
+
+def noise_response(engine, config, seconds: float = 4.0) -> tuple:
+    """(S_p, S_v): per axis of F_hat, the sum over the three measured axes and over time
+    of the squared response of the detector-filtered F_hat to a unit error of the
+    measured position (S_p) or velocity (S_v) at one sample, sampled at the nominal rate
+    (``Engine.noise_f``).  The experiment holds a hover setpoint (position, velocity and
+    acceleration given, so that every loop of the command runs on the measured state, as
+    the GCS's do) on a vehicle at rest, with the error in the telemetry only; the chain
+    is linear there (no envelope, no model-error allowance, no compensation).  Cached
+    per configuration."""
+    from dataclasses import replace
+    m = config.model
+    key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
+           m.structure, m.kp.tobytes(), m.kv.tobytes(), m.ki.tobytes(), m.kd.tobytes(), m.kd_lp,
+           config.detector.tau, tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values()
+                                             for k, v in g.items())))
+    hit = _NOISE.get(key)
+    if hit is not None:
+        return hit
+    dt = 1.0 / config.rate
+    warm, n = int(round(1.0 / dt)), int(round(seconds / dt))
+    amp = 1e-3
+    ref = Reference.trusted(np.zeros(3), np.zeros(3), np.zeros(3), 0.0)
+    tau = config.detector.tau
+    k = 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0
+    S = []
+    for which in (0, 3):  # position, velocity
+        tot = np.zeros(3)
+        for i in range(3):
+            eng = engine(replace(config, compensation="none", model_error=ModelError(), envelope=None,
+                                 estimate_noise=False, sigma_p=0.0, sigma_v=0.0))
+            calls = []
+            for s in range(warm + n + 1):
+                x = [0.0] * 6
+                if s == warm:
+                    x[which + i] = amp
+                calls.append((s * dt, x[:3], x[3:], ref, (0.0,) * 6))
+            # through the batch path (the same equations as step, section 12)
+            h = eng.run_log(CallLog.from_calls(calls)).F_hat[warm:] / amp
+            y = np.zeros(3)
+            for row in h:  # the detector's low-pass (detector.ema), sample by sample
+                y = y + k * (row - y)
+                tot += y * y
+        S.append(tot)
+    hit = _NOISE[key] = (S[0], S[1])
+    return hit
+
+
+def spurious_taps(engine, config, tail: float = 1e-3) -> np.ndarray:
+    """|h| of ``spurious_response`` for the acceleration error (input axes 0-2) and its
+    rate (input axes 3-5, the horizontal ones read from ATTITUDE), cut where what is left
+    of each response is below ``tail`` of its sum (13.3); cached per configuration."""
+    m = config.model
+    key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
+           tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values() for k, v in g.items())))
+    hit = _SPURIOUS.get(key)
+    if hit is None:
+        H = np.abs(np.concatenate([spurious_response(engine, config),
+                                   spurious_response(engine, config, channel="rate")], axis=1))
+        total = H.sum(axis=0)
+        left = total[None] - np.cumsum(H, axis=0)  # what is left after each tap
+        ok = np.all(left <= tail * np.maximum(total, 1e-12)[None], axis=(1, 2))
+        n = int(np.argmax(ok)) + 1 if ok.any() else H.shape[0]
+        hit = _SPURIOUS[key] = np.ascontiguousarray(H[:n])
+    return hit
