@@ -79,8 +79,9 @@ def run_demo(out: Path, speed: float = 5.0, plots: bool = True) -> int:
     from .testing import fly_scenario, start_stack
 
     t_start = time.monotonic()
-    old = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the demo the way Ctrl-C does
+    # SIGINT and SIGTERM stop the demo the way Ctrl-C does, also when it was started with
+    # SIGINT ignored (a background job of a script: Python then installs no KeyboardInterrupt)
+    old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     _say(f"mavguard demo: the paper's circle with its bias attack from 5 s and AUD from 15 s, mock PX4 "
          f"vehicle at {speed:g}x real time, attacker in the link, flown twice")
     _say(f"output folder: {out.resolve()}/")
@@ -111,7 +112,8 @@ def run_demo(out: Path, speed: float = 5.0, plots: bool = True) -> int:
         _say("mavguard demo: interrupted; every process it started is stopped")
         return 130
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, h in old.items():
+            signal.signal(s, h)
     _say()
     _print_timeline(results)
     _say()
