@@ -1,13 +1,18 @@
 """The echo as evidence through the real stack: scripted GCS -> mavguard -> attacker -> mock vehicle.
 
 Real processes on loopback with ephemeral ports (``mavguard.testing.start_stack``), stopped by
-the stack.  Each flight is a few seconds: the paper's circle at ``--speed 5``, the paper's bias
+the stack.  Each flight is a few seconds: the paper's circle at ``--speed 2``, the paper's bias
 attack on the setpoints from 1 s after the circle starts, the telemetry untampered.  The guard
 asks for the echo at its default 10 Hz.  Acceptance (issue 11): the tampering is flagged by the
 echo within two echo periods of onset, none before; nothing in an untampered flight; the
 recording shows the echo evidence (``/guard/echo``) apart from the model's (``/guard/flag``).
 
     python -m pytest tests/proxy/test_echo_e2e.py -q -s     # prints the figures
+
+At ``--speed 5`` the PX4 flights failed in 2 of 6 runs on an idle machine: one stage batch
+of the guard's own of ~170 ms wall (docs/echo.md, the timing verdicts) is 0.85 s of vehicle
+time there, a stale setpoint stream PX4 nearly drops out of OFFBOARD for; at 2x it is 0.34
+s, and 8 of 8 runs passed (2 of them with a busy loop on each core).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from mavguard.testing import fly_scenario, start_stack
 
 pytestmark = pytest.mark.slow
 
-SPEED = 5.0
+SPEED = 2.0  # at 5x, a stage batch of ~170 ms (the guard's own, docs/echo.md) was 0.85 s of vehicle time: flaky
 ECHO_PERIOD = 0.1  # the guard's default --echo-rate 10 Hz
 ONSET = 1.0  # paper seconds after the circle starts
 # each face's stock controller (sitl_mock.px4, sitl_mock.arducopter): the echo is theirs
