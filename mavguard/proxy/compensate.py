@@ -43,7 +43,6 @@ from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
 from mavguard.protocol.errors import ProtocolError, RemoteProtocolError, SigningKeyRequired
 from mavguard.protocol.frames import parse_frame
-from mavguard.protocol.messages import decode
 from mavguard.estimation.model import Reference
 from mavguard.protocol.setpoint import (ACCELERATION_IGNORE, FORCE_SET, POSITION_IGNORE, VELOCITY_IGNORE,
                                         replace_setpoint)
@@ -203,12 +202,15 @@ class CompensateStage:
         msg = _dialect.MAVLink_set_position_target_local_ned_message(
             sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
             *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
+        self._send_refresh(v, msg)
 
+    def _send_refresh(self, v, msg) -> None:
+        """Send a refresh; once sent, the engine is told what the frame carries (float32,
+        read in the guard's context then), as a replay reads it back, at the time the
+        recording stamps."""
         def report(wall: float, data: bytes) -> None:
-            # in force at the vehicle from when it is sent: what the frame carries
-            # (float32), as a replay reads it back, at the time the recording stamps
             try:
-                sent = decode(parse_frame(data))
+                sent = decode_setpoint(parse_frame(data))
             except ProtocolError:
                 return
             self.guard.guard_setpoint(v, sent, wall)
@@ -247,15 +249,7 @@ class CompensateStage:
             msg = _dialect.MAVLink_set_position_target_local_ned_message(
                 sp.time_boot_ms, sp.target_system, sp.target_component, sp.coordinate_frame, mask,
                 *xyz, *vel, *acc, sp.yaw, sp.yaw_rate)
-        def report(wall: float, data: bytes) -> None:
-            try:
-                sent = decode_setpoint(parse_frame(data))
-            except ProtocolError:
-                return
-            self.guard.guard_setpoint(v, sent, wall)
-
-        if self.guard.send(VEHICLE, msg, sent=report) is not None:
-            self.refreshes += 1
+        self._send_refresh(v, msg)
 
 
 def _in_form(placement, ref: Reference, fwd: Reference, engine) -> Reference:

@@ -321,7 +321,8 @@ class ParamsStage:
         r.dirty = False
         values, sources = resolve(self.cfg, r.autopilot, r.mav_autopilot, r.reported if self.enabled else {})
         values, sources = self._usable(v, r, values, sources)
-        vehicle = model_values_of(self.cfg.with_vehicle(values), r.mav_autopilot)
+        model_cfg = self.cfg.with_vehicle(values)
+        vehicle = model_values_of(model_cfg, r.mav_autopilot)
         if vehicle == r.in_force:
             return
         r.in_force = vehicle
@@ -340,7 +341,7 @@ class ParamsStage:
             self.guard.event("model", f"vehicle model: {vehicle['structure']}, "
                              f"{sum(1 for s in sources.values() if s.startswith('vehicle'))} values from the "
                              f"vehicle", "info", v, structure=vehicle["structure"], model=fields_, how=how)
-            withheld = self.cfg.with_vehicle(values).compensation_withheld()
+            withheld = model_cfg.compensation_withheld()
             if withheld is not None and self.estimators.mode == "compensate" and not r.withheld_said:
                 r.withheld_said = True
                 self.guard.event("compensation_withheld", f"mavguard: {withheld}"[:150], "warning", v,
