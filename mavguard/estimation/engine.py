@@ -505,6 +505,13 @@ class Engine:
             self._set_engage(sp, sv)
         self.detector.ready = True
 
+    def prepare(self) -> None:
+        """Compute now what the first ``set_noise`` needs (``noise_response``, a pulse
+        experiment of 20-50 ms, cached per configuration), so that a caller can build an
+        engine off its hot thread (``proxy.detect.Estimators.background``)."""
+        if self._noise_S is None:
+            self._noise_S = noise_response(self.cfg)
+
     def noise_f(self, sigma_p: float, sigma_v: float) -> float:
         """What white telemetry noise of std ``sigma_p`` (position) and ``sigma_v``
         (velocity) on every axis puts into the detector's filtered |F_hat|: 5 times the
@@ -523,8 +530,7 @@ class Engine:
     def _noise_var(self, sigma_p: float, sigma_v: float) -> np.ndarray:
         """The variance per axis of the filtered F_hat under white telemetry noise
         (``noise_f``)."""
-        if self._noise_S is None:
-            self._noise_S = noise_response(self.cfg)
+        self.prepare()
         Sp, Sv = self._noise_S
         return sigma_p * sigma_p * Sp + sigma_v * sigma_v * Sv
 

@@ -233,7 +233,7 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
         gcs.close()
         vehicle.close()
         raise UserError(f"cannot write the recording: {exc.strerror or exc}") from None
-    estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg))
+    estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg), background=True)
     if record is not None:
         record.estimators = estimators
     live = None

@@ -29,6 +29,7 @@ estimation off for 5 s.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
 from typing import Callable, Optional
@@ -70,6 +71,42 @@ class Estimator:
         return self.fail_open is None and self.mode == "compensate" and out is not None and out.compensating
 
 
+def _built(model_engine, mode: str, values: dict):
+    """An engine for ``values``, with what its first noise update needs computed
+    (``Engine.prepare``), so that the update costs the guard's thread nothing."""
+    engine = model_engine(mode, values)
+    prepare = getattr(engine, "prepare", None)
+    if prepare is not None:
+        prepare()
+    return engine
+
+
+def _said(done, how: str) -> str:
+    if done is not None:
+        done(how)
+    return how
+
+
+class _Build:
+    """A vehicle model's engine built on a thread of its own (``Estimators.background``)."""
+
+    __slots__ = ("values", "sources", "done", "engine", "error", "finished")
+
+    def __init__(self, values: dict, sources: dict, done):
+        self.values, self.sources, self.done = values, sources, done
+        self.engine = None
+        self.error: Optional[str] = None
+        self.finished = threading.Event()
+
+    def run(self, model_engine, mode: str) -> None:
+        try:
+            self.engine = _built(model_engine, mode, self.values)
+        except Exception as exc:  # noqa: BLE001 - reported on the guard's thread
+            self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self.finished.set()
+
+
 class Estimators:
     """The per-vehicle estimators: made by the detect stage, read by the compensate stage.
 
@@ -81,14 +118,21 @@ class Estimators:
 
     def __init__(self, make_engine: Callable[[str], object], mode: str,
                  model_engine: Optional[Callable[[str, dict], object]] = None,
-                 base_model: Optional[dict] = None):
+                 base_model: Optional[dict] = None, background: bool = False):
         self.make_engine = make_engine
         self.model_engine = model_engine
         self.base_model = base_model
         self.mode = mode  # what the user asked for: monitor | compensate
+        # build a vehicle's engine on a thread of its own (the daemon): the build and its
+        # first noise response take 20-50 ms (more on a loaded machine), which on the
+        # guard's thread would hold up the forwarding; a replay builds at once (its model
+        # must take effect at the same event every time)
+        self.background = background
         self.by_sysid: dict[int, Estimator] = {}
         self._models: dict[int, tuple[dict, dict]] = {}  # sysid -> (values, sources) in force
-        self._pending: dict[int, tuple[dict, dict]] = {}  # sysid -> the model waiting for an idle estimator
+        # sysid -> the model waiting for an idle estimator: (values, sources, engine or None, done)
+        self._pending: dict[int, tuple] = {}
+        self._building: dict[int, _Build] = {}  # sysid -> the model being built in the background
 
     def _engine(self, sysid: int):
         m = self._models.get(sysid)
@@ -97,40 +141,55 @@ class Estimators:
         return self.model_engine(self.mode, m[0])
 
     # -- the vehicle's model ------------------------------------------------------------------
-    def set_model(self, sysid: int, values: dict, sources: dict) -> str:
+    def set_model(self, sysid: int, values: dict, sources: dict,
+                  done: Optional[Callable[[str], None]] = None) -> str:
         """The vehicle ``sysid``'s model is now ``values`` ([vehicle] values), each key from
         ``sources[key]`` ("vehicle:...", "config", "default").  Its estimator is rebuilt on
         that model at once when it is idle; while it is handling an attack (a flag raised,
         compensation engaged) the rebuild waits for it to be idle (``apply_pending``), so a
         compensation in progress is never dropped.  Returns "applied", "deferred",
         "unchanged" (the same values: only the sources were updated), "recorded" (no
-        ``model_engine``: nothing is rebuilt) or "failed: <why>" (the old engine stays)."""
+        ``model_engine``: nothing is rebuilt), "building" (``background``: the engine is
+        being built off this thread; the old one runs until it is ready) or "failed: <why>"
+        (the old engine stays).  ``done(how)`` is called, on the guard's thread, when a
+        model that was deferred or building takes effect ("applied after deferral",
+        "applied") or fails."""
         old = self._models.get(sysid)
         ref = old[0] if old is not None else self.base_model
         if ref is not None and ref == values:
-            self._pending.pop(sysid, None)  # back to the model in force: nothing waits
+            # back to the model in force: nothing waits, a build under way is dropped
+            self._pending.pop(sysid, None)
+            self._building.pop(sysid, None)
             self._models[sysid] = (values, sources)
             return "unchanged"
         if self.model_engine is None:
             self._models[sysid] = (values, sources)
             return "recorded"
+        self._building.pop(sysid, None)  # superseded: its engine is never installed
         est = self.by_sysid.get(sysid)
         if est is not None and not self.idle(est):
-            self._pending[sysid] = (values, sources)
+            self._pending[sysid] = (values, sources, None, done)
             return "deferred"
-        return self._rebuild(sysid, values, sources)
+        return self._rebuild(sysid, values, sources, done)
 
-    def _rebuild(self, sysid: int, values: dict, sources: dict) -> str:
-        try:
-            engine = self.model_engine(self.mode, values)
-        except Exception as exc:  # noqa: BLE001 - a vehicle's values must not take the guard down
-            self._pending.pop(sysid, None)
-            return f"failed: {type(exc).__name__}: {exc}"
+    def _rebuild(self, sysid: int, values: dict, sources: dict, done=None) -> str:
         self._pending.pop(sysid, None)
+        if self.background:
+            job = self._building[sysid] = _Build(values, sources, done)
+            threading.Thread(target=job.run, args=(self.model_engine, self.mode),
+                             name=f"mavguard-model-{sysid}", daemon=True).start()
+            return "building"
+        try:
+            engine = _built(self.model_engine, self.mode, values)
+        except Exception as exc:  # noqa: BLE001 - a vehicle's values must not take the guard down
+            return f"failed: {type(exc).__name__}: {exc}"
+        self._install(sysid, engine, values, sources)
+        return "applied"
+
+    def _install(self, sysid: int, engine, values: dict, sources: dict) -> None:
         self._models[sysid] = (values, sources)
         if sysid in self.by_sysid:
             self.new(sysid, engine)
-        return "applied"
 
     @staticmethod
     def idle(est: Estimator) -> bool:
@@ -138,21 +197,52 @@ class Estimators:
         out = est.out
         return not est.active or out is None or (out.flag == 0 and not out.compensating)
 
+    def waiting(self) -> bool:
+        """A model waits for an idle estimator or for its build: the detect stage asks
+        ``apply_pending`` before each sample."""
+        return bool(self._pending or self._building)
+
     def apply_pending(self, sysid: int) -> Optional[str]:
-        """Rebuild on the deferred model if the estimator is idle now (the detect stage asks
-        before each sample); None when nothing waits or it is still busy."""
-        pend = self._pending.get(sysid)
+        """On the guard's thread, before each sample: install a model whose background
+        build finished, or rebuild on the deferred model, if the estimator is idle now.
+        Returns what happened ("applied", "applied after deferral", "building", "failed:
+        ..."; also handed to the model's ``done``), None when nothing changed."""
         est = self.by_sysid.get(sysid)
-        if pend is None or (est is not None and not self.idle(est)):
+        busy = est is not None and not self.idle(est)
+        job = self._building.get(sysid)
+        if job is not None and job.finished.is_set():
+            del self._building[sysid]
+            if job.error is not None:
+                return _said(job.done, f"failed: {job.error}")
+            if busy:  # the estimator took up an attack meanwhile: the built engine waits
+                self._pending[sysid] = (job.values, job.sources, job.engine, job.done)
+                return None
+            self._install(sysid, job.engine, job.values, job.sources)
+            return _said(job.done, "applied")
+        pend = self._pending.get(sysid)
+        if pend is None or busy:
             return None
-        return self._rebuild(sysid, *pend)
+        values, sources, engine, done = pend
+        if engine is None:
+            how = self._rebuild(sysid, values, sources, done)
+            if how != "applied":
+                return how if how == "building" else _said(done, how)
+        else:
+            self._pending.pop(sysid, None)
+            self._install(sysid, engine, values, sources)
+        return _said(done, "applied after deferral")
 
     def model(self, sysid: int) -> Optional[tuple[dict, dict]]:
         """(values, sources) in force for ``sysid``; None: the configuration's (no vehicle model yet)."""
         return self._models.get(sysid)
 
     def pending_model(self, sysid: int) -> Optional[tuple[dict, dict]]:
-        return self._pending.get(sysid)
+        """(values, sources) of the model waiting (deferred or building) for ``sysid``."""
+        job = self._building.get(sysid)
+        if job is not None:
+            return job.values, job.sources
+        pend = self._pending.get(sysid)
+        return None if pend is None else pend[:2]
 
     def new(self, sysid: int, engine=None) -> Estimator:
         old = self.by_sysid.get(sysid)
@@ -257,8 +347,8 @@ class DetectStage:
         est = ests.by_sysid.get(v.sysid)
         if est is None:
             return
-        if ests._pending and ests.pending_model(v.sysid) is not None:
-            est = self._apply_deferred(v, est)
+        if ests._pending or ests._building:
+            est = self._apply_model(v, est)
         opts = g.opts
         now = g.clock()
         reason = None
@@ -322,20 +412,12 @@ class DetectStage:
         if g._hooks["estimate"]:
             g.dispatch("estimate", v, out, smp)
 
-    def _apply_deferred(self, v: VehicleState, est: Estimator) -> Estimator:
-        """A vehicle model that waited for the estimator to be idle: rebuilt on it now if it is."""
-        how = self.estimators.apply_pending(v.sysid)
-        if how is None:
+    def _apply_model(self, v: VehicleState, est: Estimator) -> Estimator:
+        """A vehicle model that waited for the estimator to be idle, or for its build: in
+        force from this sample if it is ready and the estimator idle (the params stage
+        says so, through the model's ``done``)."""
+        if self.estimators.apply_pending(v.sysid) is None:
             return est
-        values, sources = self.estimators.model(v.sysid)
-        if how == "applied":
-            self.guard.event("model", "vehicle model applied (deferred while the estimator handled an attack); "
-                             "estimator restarted", "notice", v, how="applied after deferral",
-                             structure=values.get("structure"),
-                             model={k: {"value": values.get(k), "source": s} for k, s in sources.items()})
-        else:
-            self.guard.event("model_failed", f"mavguard: vehicle model not applied: {how[7:]}"[:150], "warning",
-                             v, statustext=True)
         return self.estimators.get(v.sysid)
 
     def _error(self, v: VehicleState, est: Estimator, exc: Exception, now: float) -> None:

@@ -326,10 +326,23 @@ class ParamsStage:
         if vehicle == r.in_force:
             return
         r.in_force = vehicle
-        how = self.estimators.set_model(sysid, vehicle, sources)
+        fields_ = {k: {"value": _plain(vehicle[k]), "source": sources[k]} for k in sources}
+
+        def report(how: str) -> None:
+            self._report(v, r, vehicle, fields_, model_cfg, how)
+
+        how = self.estimators.set_model(sysid, vehicle, sources, done=report)
+        report(how)
+
+    def _report(self, v: VehicleState, r: _Read, vehicle: dict, fields_: dict, model_cfg: GuardConfig,
+                how: str) -> None:
+        """What became of a model handed to the detect stage: at once, or when it took
+        effect after waiting for an idle estimator or for its build."""
         if how == "unchanged":
             return
-        fields_ = {k: {"value": _plain(vehicle[k]), "source": sources[k]} for k in sources}
+        if how == "building":
+            self.guard.log({"event": "model_building", "sysid": v.sysid, "structure": vehicle["structure"]})
+            return
         if how == "deferred":
             self.guard.event("model_deferred", "vehicle model change deferred: the estimator is handling an "
                              "attack; it applies when the estimator is idle", "notice", v,
@@ -338,9 +351,14 @@ class ParamsStage:
             self.guard.event("model_failed", f"mavguard: vehicle model not applied: {how[7:]}"[:150], "warning",
                              v, statustext=True, structure=vehicle["structure"], model=fields_)
         else:
-            self.guard.event("model", f"vehicle model: {vehicle['structure']}, "
-                             f"{sum(1 for s in sources.values() if s.startswith('vehicle'))} values from the "
-                             f"vehicle", "info", v, structure=vehicle["structure"], model=fields_, how=how)
+            text = (f"vehicle model: {vehicle['structure']}, "
+                    f"{sum(1 for f in fields_.values() if f['source'].startswith('vehicle'))} values from the "
+                    f"vehicle")
+            if how == "applied after deferral":
+                text = ("vehicle model applied (deferred while the estimator handled an attack); "
+                        "estimator restarted")
+            self.guard.event("model", text, "info" if how != "applied after deferral" else "notice", v,
+                             structure=vehicle["structure"], model=fields_, how=how)
             withheld = model_cfg.compensation_withheld()
             if withheld is not None and self.estimators.mode == "compensate" and not r.withheld_said:
                 r.withheld_said = True

@@ -399,3 +399,113 @@ def test_the_guard_reads_the_px4_mocks_parameters_and_follows_a_gcs_param_set(ma
     model = summary["vehicles"]["1"]["model"]
     assert model["kp"]["source"] == KP_SOURCE and model["kp"]["value"][0] == pytest.approx(0.5 * kv[0])
     assert summary["guard"]["stage_errors"] == 0
+
+
+# -- the daemon's background build --------------------------------------------------------------
+
+class _Gate:
+    """A model_engine whose builds wait until the test lets them finish."""
+
+    def __init__(self, schedule):
+        import threading
+        self.release = threading.Event()
+        self.started = threading.Event()
+        self.schedule = schedule
+        self.made = []
+        self.threads = []
+
+    def __call__(self, mode, values):
+        import threading
+        self.threads.append(threading.current_thread())
+        self.started.set()
+        assert self.release.wait(10.0), "the test never released the build"
+        e = FakeEngine(mode, self.schedule)
+        self.made.append((values["kp"], e))
+        return e
+
+
+def _fly(h, t0, t1):
+    t = t0
+    while t < t1 - 1e-9:
+        h.clock.t += 0.02
+        h.from_gcs(setpoint(t=t))
+        h.from_vehicle(lpn(t))
+        t += 0.02
+
+
+def _background_stack(schedule):
+    import threading
+    cfg = GuardConfig.load(None)
+    gate = _Gate(schedule)
+    est = Estimators(lambda mode: FakeEngine(mode, schedule), "compensate", gate,
+                     base_model=model_values_of(cfg), background=True)
+    h = Harness([DetectStage(est), ParamsStage(cfg, est), Events()], mode="compensate")
+    h.ev = h.guard.stages[-1]
+    h.from_vehicle(heartbeat())
+    return h, est, gate, threading.current_thread()
+
+
+def _wait_built(gate, est, sysid=1):
+    job = est._building.get(sysid)
+    assert job is not None
+    assert job.finished.wait(10.0)
+
+
+def test_the_daemon_builds_the_vehicles_engine_off_the_guards_thread():
+    h, est, gate, me = _background_stack([(0.0, 0, False)])
+    _fly(h, 1.0, 1.5)
+    engine = est.get(1).engine
+    t0 = time.perf_counter()
+    answer(h, {"MPC_XY_P": 0.5, "MPC_XY_VEL_P_ACC": 2.0, "MPC_Z_P": 1.0, "MPC_Z_VEL_P_ACC": 4.0})
+    assert gate.started.wait(10.0)
+    # the guard's thread went on: the build waits for the test, the old engine keeps running
+    assert time.perf_counter() - t0 < 5.0 and gate.threads[0] is not me
+    _fly(h, 1.5, 2.0)
+    assert est.get(1).engine is engine and not h.ev("model")
+    assert h.guard.summary(h.guard.vehicles[1])["model"]["pending"]["kp"]["value"] == [1.0, 1.0, 4.0]
+    gate.release.set()
+    _wait_built(gate, est)
+    _fly(h, 2.0, 2.04)  # the next sample installs it
+    assert est.get(1).engine is gate.made[-1][1]
+    model = h.ev("model")
+    assert len(model) == 1 and model[0]["how"] == "applied" and model[0]["model"]["kp"]["source"] == KP_SOURCE
+    assert "pending" not in h.guard.summary(h.guard.vehicles[1])["model"]
+
+
+def test_a_build_that_finishes_during_an_attack_waits_for_the_estimator_to_be_idle():
+    schedule = [(0.0, 0, False), (2.0, 1, True), (3.0, 0, False)]  # compensating from 2 to 3 s
+    h, est, gate, _ = _background_stack(schedule)
+    _fly(h, 1.0, 1.5)
+    answer(h, {"MPC_XY_P": 0.5, "MPC_XY_VEL_P_ACC": 2.0, "MPC_Z_P": 1.0, "MPC_Z_VEL_P_ACC": 4.0})
+    assert gate.started.wait(10.0)
+    _fly(h, 1.5, 2.5)
+    engine = est.get(1).engine
+    assert est.get(1).compensating
+    gate.release.set()
+    _wait_built(gate, est)
+    _fly(h, 2.5, 2.9)
+    assert est.get(1).engine is engine and est.get(1).compensating  # not dropped
+    _fly(h, 2.9, 3.3)
+    assert est.get(1).engine is gate.made[-1][1]
+    assert h.ev("model")[-1]["how"] == "applied after deferral"
+
+
+def test_a_build_that_fails_leaves_the_old_engine_and_says_so():
+    cfg = GuardConfig.load(None)
+
+    def broken(mode, values):
+        raise ValueError("no stable gain for these values")
+
+    est = Estimators(lambda mode: FakeEngine(mode, [(0.0, 0, False)]), "monitor", broken,
+                     base_model=model_values_of(cfg), background=True)
+    h = Harness([DetectStage(est), ParamsStage(cfg, est), Events()], mode="monitor")
+    h.ev = h.guard.stages[-1]
+    h.from_vehicle(heartbeat())
+    _fly(h, 1.0, 1.2)
+    engine = est.get(1).engine
+    answer(h, {"MPC_XY_P": 0.5, "MPC_XY_VEL_P_ACC": 2.0, "MPC_Z_P": 1.0, "MPC_Z_VEL_P_ACC": 4.0})
+    _wait_built(None, est)
+    _fly(h, 1.2, 1.3)
+    assert est.get(1).engine is engine
+    failed = h.ev("model_failed")
+    assert len(failed) == 1 and "no stable gain" in failed[0]["text"]
