@@ -18,6 +18,10 @@ carry their own severity and say whether they go to the GCS.  STATUSTEXTs are
 rate-limited per vehicle: a burst of 3, then one per ``alert_interval`` wall
 seconds; when the budget is spent the newest flag state waits and goes out as
 soon as it is available (an intermediate state that was superseded is only logged).
+
+The flag reported is the engine's without its attack part while the mismatch stage
+judges the evidence a model mismatch (``mismatch.reported_flag``): the vehicle's echo shows
+it flies exactly what the guard sent (proxy/mismatch.py, docs/echo.md).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ from mavguard.protocol.build import statustext_messages
 
 from .detect import Estimators
 from .guard import GCS
+from .mismatch import reported_flag
 
 __all__ = ["AlertStage", "flag_text", "flag_severity", "echo_text"]
 
@@ -115,23 +120,26 @@ class AlertStage:
         started = None if est is None else est.started_t
         if started is not None and out.t - started < self.warmup:
             return  # warming up (after a start, a pause or a restart): no verdict yet
-        key = (out.flag, out.compensated)
+        flag = reported_flag(self.estimators, v.sysid, out.flag)  # without a model mismatch's attack
+        comp = out.compensated and flag in (1, 3)
+        key = (flag, comp)
         prev = self._flag.get(v.sysid)
         if key == prev:
             return
         self._flag[v.sysid] = key
         g = self.guard
         f_norm = float(np.linalg.norm(out.F_hat))
-        self.transitions.append((v.sysid, out.t, out.flag, out.compensated))
-        g.log({"event": "flag", "sysid": v.sysid, "t_vehicle": round(out.t, 4), "flag": out.flag,
-               "name": FLAG_NAMES[out.flag], "compensated": out.compensated,
+        self.transitions.append((v.sysid, out.t, flag, comp))
+        g.log({"event": "flag", "sysid": v.sysid, "t_vehicle": round(out.t, 4), "flag": flag,
+               "name": FLAG_NAMES[flag], "compensated": comp,
+               **({} if flag == out.flag else {"engine_flag": out.flag, "why": "model mismatch"}),
                "compensating": out.compensating, "previous": None if prev is None else list(prev),
                "F_hat": [round(float(x), 4) for x in out.F_hat], "F_hat_norm": round(f_norm, 4),
                "r": round(float(out.r), 6), "e_p_norm": round(float(np.linalg.norm(out.e_p)), 4)})
-        if not self.statustext or (prev is None and out.flag == 0):
+        if not self.statustext or (prev is None and flag == 0):
             return  # the first "safe" is not news
-        text = flag_text(out.flag, out.compensated, f_norm if out.flag in (1, 3) else None)
-        sev = flag_severity(out.flag, out.compensated)
+        text = flag_text(flag, comp, f_norm if flag in (1, 3) else None)
+        sev = flag_severity(flag, comp)
         if self._bucket(v.sysid).take(g.clock()):
             self._pending.pop(v.sysid, None)
             self._statustext(v.sysid, text, sev)

@@ -70,7 +70,9 @@ def estimate(v, out, smp, now: float, est) -> tuple:
     return ([("/guard/flag", {"sysid": v.sysid, "flag": out.flag, "name": FLAG_NAMES[out.flag],
                               "compensated": out.compensated, "compensating": out.compensating,
                               "engine_mode": None if est is None else est.mode,
-                              "fail_open": est is not None and est.fail_open is not None}),
+                              "fail_open": est is not None and est.fail_open is not None,
+                              # why compensation is withheld (proxy/mismatch.py: a model mismatch)
+                              "withheld": getattr(est, "withheld", None)}),
              ("/guard/estimate", {"sysid": v.sysid, "F_hat": F_hat, "u_c": _l(out.u_c),
                                   "F_hat_norm": float(np.linalg.norm(out.F_hat)),
                                   "sample_age_ms": 1000.0 * (now - smp.wall)}),

@@ -262,6 +262,9 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
         echo = EchoStage(echo_rate, args.echo_window, request=not args.no_rate_requests, recorder=record, live=live,
                          estimators=estimators)
         stages.insert(3, echo)
+        # right after the detect stage: it judges the estimate before the refresh and the alert
+        from .mismatch import MismatchStage
+        stages.insert(1, MismatchStage(estimators, echo, warmup=cfg.detector.warmup))
     if live is not None:  # before the record stage: /guard/status carries its counters
         stages.append(live)
     if record is not None:

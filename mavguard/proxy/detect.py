@@ -45,7 +45,7 @@ class Estimator:
 
     __slots__ = ("engine", "mode", "active", "started_t", "pause_reason", "out", "fail_open",
                  "healthy_since", "behind_since", "disabled_until", "errors", "error_times", "steps",
-                 "step_cost", "paused_samples")
+                 "step_cost", "paused_samples", "withheld")
 
     def __init__(self, engine, mode: str):
         self.engine = engine
@@ -63,12 +63,14 @@ class Estimator:
         self.steps = 0
         self.paused_samples = 0  # samples handed over while paused (steps + these + errors: every sample)
         self.step_cost: deque = deque(maxlen=2000)
+        self.withheld: Optional[str] = None  # why compensation is off on this estimate (proxy/mismatch.py)
 
     @property
     def compensating(self) -> bool:
         """The hot path may rewrite this vehicle's setpoints now."""
         out = self.out
-        return self.fail_open is None and self.mode == "compensate" and out is not None and out.compensating
+        return (self.fail_open is None and self.withheld is None and self.mode == "compensate" and out is not None
+                and out.compensating)
 
 
 def _built(model_engine, mode: str, values: dict):

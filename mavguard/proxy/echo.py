@@ -429,6 +429,8 @@ class _State:
     timing_delay_max: float = 0.0  # the largest |delay| of a "timing" echo (signed)
     episode_t: Optional[float] = None  # echo stamp at which the standing evidence began
     withdrawn: int = 0  # evidence episodes a mode change of the vehicle's own explained
+    # (stamp, status) of the judged echoes (match / mismatch / timing): ``coverage``
+    recent: deque = field(default_factory=lambda: deque(maxlen=512))
 
 
 class EchoStage:
@@ -497,6 +499,7 @@ class EchoStage:
         st.asked_at = None
         st.gcs_interval = None
         st.history.clear()  # the old stamps are on the old clock
+        st.recent.clear()
         st.meter.reset()
         st.last_t = None
 
@@ -609,6 +612,8 @@ class EchoStage:
 
     def _judged(self, v: VehicleState, st: _State, msg, vd: Verdict, wall: float) -> None:
         st.counts[vd.status] += 1
+        if vd.status != "skipped":
+            st.recent.append((vd.t, vd.status))
         if vd.status == "skipped":
             st.skipped[vd.reason] = st.skipped.get(vd.reason, 0) + 1
         elif vd.status == "timing":
@@ -650,6 +655,37 @@ class EchoStage:
                 live._put("/guard/echo", channels.with_time(dict(doc), t), t_ns)
             if rec is not None and getattr(rec, "mcap", None) is not None:
                 rec._call(rec.mcap.record, "/guard/echo", doc, t_ns, t)
+
+    def coverage(self, v: VehicleState, t0: float, t1: float, gap: float) -> str:
+        """What the echoes say about the vehicle time from ``t0`` to ``t1`` and since
+        (``mismatch.MismatchStage``): "tampered" (an echo stamped from ``t0 - gap`` on
+        mismatched or was a timing verdict, or the evidence stands), "clean" (matched echoes
+        from at most ``gap`` after ``t0`` to at or after ``t1``, none further apart than
+        ``gap``), "pending" (clean so far, the newest within ``gap`` before ``t1``: the next
+        one decides) or "uncovered" (no judged echo stream over the span)."""
+        st = self._st.get(v.sysid)
+        if st is None:
+            return "uncovered"
+        if st.evidence:
+            return "tampered"
+        ts = []
+        for t, status in reversed(st.recent):
+            if t < t0 - gap:
+                break
+            if status != "match":
+                return "tampered"
+            ts.append(t)
+        if not ts:
+            return "uncovered"
+        ts.reverse()
+        if ts[0] > t0 + gap:
+            return "uncovered"
+        for a, b in zip(ts, ts[1:]):
+            if b - a > gap:
+                return "uncovered"
+        if ts[-1] >= t1:
+            return "clean"
+        return "pending" if t1 - ts[-1] <= gap else "uncovered"
 
     def describe(self, v: VehicleState, doc: dict) -> None:
         st = self._st.get(v.sysid)

@@ -4,7 +4,8 @@
     telemetry 49.9 Hz | frames gcs>veh 1234 veh>gcs 5678 rewritten 200 | estimator 231 us
 
 (one line; a vehicle that is paused says why instead of the flag; the model in force
-closes it: ``model px4 kp 1.71/1.71/4 (vehicle)``).  The same numbers go to the
+closes it: ``model px4 kp 1.71/1.71/4 (vehicle)``; ``| MODEL MISMATCH`` before it while the
+mismatch stage's verdict stands, and the flag without its attack part then).  The same numbers go to the
 ``status`` hook as a dict, which the record stage writes to ``/guard/status``; each
 vehicle's entry is its summary (``Guard.summary``), with the model in force under
 "model": every value and its source (params stage).  With several vehicles on the link
@@ -21,6 +22,8 @@ from typing import Callable, Optional
 import numpy as np
 
 from mavguard.estimation.detector import FLAG_NAMES
+
+from .mismatch import reported_flag
 
 __all__ = ["StatusStage"]
 
@@ -44,6 +47,12 @@ def _echo_part(echo: Optional[dict]) -> str:
         return " | echo MISMATCH"
     judged = echo.get("matched", 0) + echo.get("mismatched", 0)
     return f" | echo ok {echo.get('matched', 0)}/{judged}"
+
+
+def _mismatch_part(mm: Optional[dict]) -> str:
+    """`` | MODEL MISMATCH``: the vehicle flies the setpoints sent but not as modelled
+    (proxy/mismatch.py): no attack flag or correction on the model."""
+    return " | MODEL MISMATCH" if mm and mm.get("standing") else ""
 
 
 class StatusStage:
@@ -83,7 +92,9 @@ class StatusStage:
                 state = f"paused: {est.pause_reason}" if est is not None and est.pause_reason else "waiting"
                 fpart = ""
             else:
-                state = f"flag {out.flag} {FLAG_NAMES[out.flag]}" + (", compensated" if out.compensated else "")
+                flag = reported_flag(self.estimators, v.sysid, out.flag)
+                state = f"flag {flag} {FLAG_NAMES[flag]}" + (", compensated" if out.compensated and flag in (1, 3)
+                                                             else "")
                 if est.fail_open:
                     state += " [FAIL-OPEN]"
                 fpart = f" | |F_hat| {float(np.linalg.norm(out.F_hat)):.2f} m/s^2"
@@ -91,6 +102,7 @@ class StatusStage:
             cost = s.get("step_cost_us")
             parts.append(f"{head} | {state}{fpart} | telemetry {'-' if rate is None else f'{rate:.1f}'} Hz"
                          f" | estimator {'-' if cost is None else cost['mean']} us" + _echo_part(s.get("echo"))
+                         + _mismatch_part(s.get("model_mismatch"))
                          + _model_part(s.get("model")))
         frames = (f"frames gcs>veh {link.get('frames_gcs_to_vehicle', 0)} veh>gcs "
                   f"{link.get('frames_vehicle_to_gcs', 0)} rewritten {link.get('setpoints_rewritten', 0)}")

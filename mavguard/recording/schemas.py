@@ -156,6 +156,9 @@ _SCHEMAS = {
             "name": _STR,
             "compensated": _BOOL,
             "compensating": _BOOL,
+            "withheld": {"type": ["string", "null"],
+                         "description": "why compensation is withheld on this estimate: a model mismatch "
+                                        "(proxy/mismatch.py; the flag is the engine's, /guard/events has the verdict)"},
         },
         ["flag", "name", "compensated", "compensating"],
     ),

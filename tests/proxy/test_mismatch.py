@@ -1,0 +1,198 @@
+"""The mismatch stage: attack evidence with the vehicle flying exactly what the guard sent is
+the model's error, said once; an echo that shows tampering keeps it an attack
+(proxy/mismatch.py, docs/echo.md "Model mismatch").
+
+In process, no socket: the stage's decision on hand-made echo verdicts and estimates, and one
+short lockstep flight of the daemon's guard against the mock with a wrong model and with an
+attack (tests/evaluate has the suites' figures).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mavguard.proxy.detect import Estimator, Estimators
+from mavguard.proxy.echo import EchoStage
+from mavguard.proxy.mismatch import PENDING, WITHHELD, MismatchStage, reported_flag
+
+
+class _Guard:
+    def __init__(self):
+        self.events: list = []
+
+    def event(self, kind, text, severity="info", v=None, statustext=False, **kw):
+        self.events.append({"event": kind, "text": text, "severity": severity, "statustext": statustext, **kw})
+
+
+def _out(t, flag=0, compensating=False):
+    return SimpleNamespace(t=t, flag=flag, compensating=compensating, compensated=False,
+                           F_hat=np.zeros(3), restarted=False)
+
+
+class _Rig:
+    """Estimators with one estimator, an echo stage fed verdicts by hand, the mismatch stage."""
+
+    def __init__(self, echo=True):
+        self.ests = Estimators(lambda mode: SimpleNamespace(restarts=0), "compensate")
+        self.est = self.ests.new(1)
+        self.est.started_t = 0.0
+        self.echo = EchoStage(10.0, 0.1) if echo else None
+        self.stage = MismatchStage(self.ests, self.echo, warmup=1.0)
+        self.guard = _Guard()
+        self.stage.attach(self.guard)
+        self.v = SimpleNamespace(sysid=1)
+        if echo:
+            self.echo._state(self.v)
+
+    def echoes(self, t0, t1, status="match", every=0.1):
+        st = self.echo._state(self.v)
+        n = int(round((t1 - t0) / every))
+        for k in range(n + 1):
+            st.recent.append((round(t0 + k * every, 6), status))
+
+    def step(self, t, flag=0, compensating=False):
+        out = _out(t, flag, compensating)
+        self.est.out = out
+        self.est.active = True
+        self.stage.estimate(self.v, out, None)
+        return reported_flag(self.ests, 1, flag)
+
+
+def test_coverage_reads_the_judged_echoes():
+    r = _Rig()
+    r.echoes(0.0, 3.0)
+    assert r.echo.coverage(r.v, 1.0, 2.95, 0.3) == "clean"
+    assert r.echo.coverage(r.v, 1.0, 3.05, 0.3) == "pending"  # the next echo decides
+    assert r.echo.coverage(r.v, 1.0, 3.5, 0.3) == "uncovered"  # the stream stopped
+    assert r.echo.coverage(r.v, 3.5, 3.6, 0.3) == "uncovered"  # nothing at the span's start
+    st = r.echo._state(r.v)
+    st.recent.append((3.1, "timing"))  # a delivery outside the window: a delay attack looks so
+    assert r.echo.coverage(r.v, 1.0, 3.0, 0.3) == "tampered"
+    r2 = _Rig()
+    r2.echoes(0.0, 1.0)
+    r2.echoes(1.5, 3.0)  # a gap of 0.5 s (echoes skipped: a pause of the stream)
+    assert r2.echo.coverage(r2.v, 0.5, 2.9, 0.3) == "uncovered"
+    assert r2.echo.coverage(r2.v, 1.6, 2.9, 0.3) == "clean"
+    r2.echo._state(r2.v).evidence = True
+    assert r2.echo.coverage(r2.v, 1.6, 2.9, 0.3) == "tampered"
+
+
+def test_clean_echo_makes_the_evidence_a_mismatch_said_once_and_withholds_compensation():
+    r = _Rig()
+    r.echoes(0.0, 5.0)
+    assert r.step(2.0) == 0 and r.est.withheld is None
+    # the evidence begins (compensation engaging on F_hat, then flag 1) with the echo matched to 5 s
+    assert r.step(4.0, 0, compensating=True) == 0
+    assert r.est.withheld == WITHHELD and not r.est.compensating
+    assert r.step(4.02, 1, compensating=True) == 0  # reported without its attack part
+    assert r.step(4.04, 3, compensating=True) == 2  # the AUD part stays
+    said = [e for e in r.guard.events if e["event"] == "model_mismatch"]
+    assert len(said) == 1 and said[0]["statustext"] and said[0]["severity"] == "warning"
+    assert "MODEL MISMATCH" in said[0]["text"]
+    # a later episode: not said again, still no attack, compensation still withheld
+    r.step(4.5)
+    assert r.est.withheld == WITHHELD  # the verdict stands between episodes
+    r.echoes(5.1, 8.0)
+    assert r.step(7.0, 1) == 0
+    assert len([e for e in r.guard.events if e["event"] == "model_mismatch"]) == 1
+    doc: dict = {}
+    r.stage.describe(r.v, doc)
+    mm = doc["model_mismatch"]
+    assert mm["standing"] and mm["episodes"]["mismatch"] == 2 and mm["suppressed_s"] > 0
+
+
+def test_an_echo_that_shows_tampering_keeps_it_an_attack_also_after_a_mismatch():
+    r = _Rig()
+    r.echoes(0.0, 3.0)
+    r.echoes(3.1, 3.1, "mismatch")
+    assert r.step(3.3, 1) == 1 and r.est.withheld is None
+    assert not [e for e in r.guard.events if e["event"] == "model_mismatch"]
+    # a mismatch verdict first, then the echo shows a changed setpoint during the same episode
+    r = _Rig()
+    r.echoes(0.0, 5.0)
+    assert r.step(4.0, 1) == 0
+    r.echoes(5.1, 5.1, "mismatch")
+    assert r.step(5.2, 1) == 1  # an attack now: never the reverse
+    assert r.step(5.3, 1) == 1
+    # compensation stays withheld: the model is wrong, the echo alerts on its own
+    assert r.est.withheld == WITHHELD
+
+
+def test_pending_waits_for_the_next_echo_and_an_echo_that_stops_leaves_the_models_verdict():
+    r = _Rig()
+    r.echoes(0.0, 3.0)
+    assert r.step(3.05, 1) == 0 and r.est.withheld == PENDING  # the next echo is due at 3.1
+    r.echoes(3.1, 3.1)
+    assert r.step(3.12, 1) == 0 and r.est.withheld == WITHHELD
+    r = _Rig()
+    r.echoes(0.0, 3.0)
+    assert r.step(3.05, 1) == 0
+    assert r.step(3.2, 1) == 0  # still within the wait (two periods and the window)
+    assert r.step(3.4, 1) == 1 and r.est.withheld is None  # no echo came: the model's verdict
+    assert not [e for e in r.guard.events if e["event"] == "model_mismatch"]
+
+
+def test_without_echo_or_coverage_the_flag_is_the_models():
+    r = _Rig(echo=False)
+    assert r.step(3.0, 1, compensating=True) == 1 and r.est.withheld is None
+    r = _Rig()  # echo stage, but no judged echo (the vehicle does not stream it)
+    assert r.step(3.0, 1) == 1 and r.est.withheld is None
+    r = _Rig()
+    r.echoes(0.0, 3.0)
+    assert r.step(0.5, 1) == 1  # the detector's warm-up: no verdict is judged
+    assert r.est.withheld is None
+
+
+def test_the_verdict_clears_on_a_reboot_and_on_a_new_model():
+    r = _Rig()
+    r.echoes(0.0, 5.0)
+    r.step(4.0, 1)
+    assert r.stage.standing(1)
+    r.stage.reboot(r.v)
+    assert not r.stage.standing(1) and r.est.withheld is None
+    assert [e["event"] for e in r.guard.events] == ["model_mismatch", "model_mismatch_cleared"]
+    r.step(4.2)
+    r.step(4.5, 1)
+    assert r.stage.standing(1)
+    r.ests._models[1] = ({"kp": [1.0, 1.0, 1.0]}, {"kp": "vehicle:MPC_XY_P"})  # the params stage's new model
+    r.step(4.6)
+    assert not r.stage.standing(1) and r.est.withheld is None
+    assert r.guard.events[-1]["event"] == "model_mismatch_cleared"
+
+
+def test_the_estimator_withholds_compensation_while_withheld():
+    est = Estimator(SimpleNamespace(), "compensate")
+    est.out = _out(1.0, 1, compensating=True)
+    assert est.compensating
+    est.withheld = WITHHELD
+    assert not est.compensating
+
+
+@pytest.mark.parametrize("autopilot", ["px4"])
+def test_the_daemons_guard_puts_the_stage_before_the_refresh_and_the_alert(autopilot):
+    from mavguard.evaluate.lockstep import daemon_args, daemon_guard
+
+    guard, comp, alert, fwd = daemon_guard(daemon_args("compensate"), lambda line: None)
+    try:
+        names = [type(s).__name__ for s in guard.stages]
+        i = names.index("MismatchStage")
+        assert names.index("DetectStage") < i < names.index("CompensateStage") < names.index("AlertStage")
+        assert guard.stages[i].echo_stage is guard.stages[names.index("EchoStage")]
+    finally:
+        fwd.close()
+
+
+def test_once_said_an_uncovered_episode_is_no_attack_but_a_tampered_one_is():
+    r = _Rig()
+    r.echoes(0.0, 5.0)
+    assert r.step(4.0, 1) == 0
+    r.step(4.5)
+    # the GCS paused: no echo judged after 5.0 s, evidence at 6 s
+    assert r.step(6.0, 1) == 0  # the model is known wrong: not an attack on its evidence alone
+    assert r.step(6.5, 1) == 0
+    r.step(6.6)
+    r.echoes(6.7, 6.7, "mismatch")
+    assert r.step(6.8, 1) == 1
