@@ -20,6 +20,10 @@ samples, the same setpoints in force.  Per detector and flight:
 * detected: its alarm is up at some sample in [onset, until) (a flag already up at onset
   counts, delay 0; the twin's rate in the same window says how often that is chance);
   delay: from onset to that sample;
+* the proposed chain's flags are the ones the guard reports (``mismatch.reported_flag``:
+  without the attack part of a model mismatch); beside them, per flight, the vehicle's
+  echo (``echo_*``: its evidence of a changed setpoint, proxy/echo.py) and the guard's
+  alert on either (``guard_*``), and the engine's own pre-onset attack flags;
 * ROC: the same on a grid of thresholds around the one in use (the proposed chain's r
   threshold offline on the recorded r, with the same persistence; the baselines' h).
 """
@@ -266,6 +270,14 @@ def fly_pair(f: Flight, kind: str, tuning: dict, *, mode: str = "compensate", co
     dets["proposed"]["false_aud_flags"] = _count_before(rec_a.t, rising(aud_a, rec_a.start),
                                                         onset if onset is not None else math.inf)
     dets["proposed"]["aud_in_window"] = None if onset is None else _first_in(rec_a.t, aud_a, onset, until) is not None
+    # the vehicle's echo (proxy/echo.py), and the guard's attack alert: the model's reported flag or the echo
+    echo_a, echo_t = rec_a.echo & rec_a.armed, rec_t.echo & rec_t.armed
+    for key, sa, sb in (("echo", echo_a, echo_t), ("guard", s_p_a | echo_a, s_p_t | echo_t)):
+        j = _judge(rec_a, rec_t, sa, sb, onset, until)
+        dets["proposed"].update({f"{key}_{k}": j[k] for k in ("false_attack_flags", "detected", "delay_s")})
+    dets["proposed"]["engine_false_attack_flags"] = _count_before(
+        rec_a.t, rising(((rec_a.engine_flag == 1) | (rec_a.engine_flag == 3)) & rec_a.armed & ~rec_a.start,
+                        rec_a.start), onset if onset is not None else math.inf)
     roc["proposed"] = [_roc_point(rec_a, rec_t, rec_a.r, rec_t.r, h, onset, until) for h in R_GRID]
     st_a, st_t = baseline_statistics(rec_a, tuning), baseline_statistics(rec_t, tuning)
     for name in BASELINES:
@@ -312,6 +324,13 @@ def _block(recs: list, name: str) -> dict:
            "delay_p95_s": _pct(delays, 95),
            "twin_flag_rate": None if not n else round(sum(1 for x in d if x["twin_flagged"]) / n, 4)}
     if name == "proposed":
+        for key in ("echo", "guard"):
+            dl = [x[f"{key}_delay_s"] for x in d if x.get(f"{key}_delay_s") is not None]
+            out[key] = {"detected": sum(1 for x in d if x.get(f"{key}_detected")),
+                        "delay_median_s": None if not dl else round(statistics.median(dl), 4),
+                        "delay_max_s": None if not dl else round(max(dl), 4),
+                        "false_attack_flags": sum(x.get(f"{key}_false_attack_flags") or 0 for x in
+                                                  (r["detectors"][name] for r in recs))}
         ups = [r["upsilon_p_added_m"] for r in started if r["upsilon_p_added_m"] is not None]
         dev = [r["deviation_from_twin_m"] for r in started if r["deviation_from_twin_m"] is not None]
         out["upsilon_p_added_m"] = None if not ups else round(sum(ups) / len(ups), 5)

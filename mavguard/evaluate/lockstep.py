@@ -11,7 +11,11 @@ own encoder.  The guard is the daemon's: ``Guard`` with the stages assembled as
 defaults (``mavguard proxy --mode compensate``) and the shipped configuration and gains.
 What the forwarding loop does per datagram (``proxy/loop.py``: split, ask the compensate
 stage for a rewrite of each setpoint, send, hand the typed event to the guard; telemetry:
-send first, then the event) is done here, on one simulated clock instead of the sockets.
+send first, then the event, for every datagram with an id the guard reads,
+``GUARD_INTEREST``: the telemetry, the geodetic anchors and the vehicle's echo, which the
+mock sends at the rate the echo stage asks for) is done here, on one simulated clock
+instead of the sockets.  The flags counted are the ones the guard reports
+(``mismatch.reported_flag``: without the attack part of a model mismatch).
 
 One clock: the vehicle's.  The vehicle steps 2 ms at a time; after each step its
 datagrams go through the guard to the GCS, the guard's outbox (rate requests, correction
@@ -39,7 +43,8 @@ from mavguard.protocol.setpoint import (ACCELERATION_IGNORE, POSITION_IGNORE, VE
                                         CoordinateFrame)
 from mavguard.proxy.autopilot import AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED, MAV_TYPE_GCS
 from mavguard.proxy.events import MSG_SETPOINT, GcsDatagram, Setpoint, VehicleDatagram
-from mavguard.proxy.guard import VEHICLE, VEHICLE_INTEREST
+from mavguard.proxy.guard import GUARD_INTEREST, VEHICLE
+from mavguard.proxy.mismatch import reported_flag
 
 from .flights import Flight, anchors_on_telemetry, end_point, setpoint_at
 
@@ -407,7 +412,8 @@ class _Observer:
         started = None if est is None else est.started_t
         if started is not None and out.t - started < self.warmup:
             return  # the detector's warm-up: no verdict (the alert stage's rule)
-        att, aud = out.flag in (1, 3), out.flag in (2, 3)
+        flag = reported_flag(self.estimators, v.sysid, out.flag)  # as the guard reports it
+        att, aud = flag in (1, 3), flag in (2, 3)
         dt = 0.0 if self._t is None else min(max(out.t - self._t, 0.0), 0.5)
         self._t = out.t
         self.verdict_time += dt
@@ -415,7 +421,7 @@ class _Observer:
             if now:
                 self.flag_time[name] += dt
             if now and not before:
-                self.edges.append((out.t, name, int(out.flag), bool(out.compensated),
+                self.edges.append((out.t, name, int(flag), bool(out.compensated),
                                    float(math.sqrt(sum(float(c) ** 2 for c in out.F_hat))), float(out.r),
                                    float(math.sqrt(sum(float(c) ** 2 for c in out.e_p)))))
         self.attack, self.aud = att, aud
@@ -535,7 +541,7 @@ def fly(flight: Flight, *, mode: str = "compensate", config: Optional[str] = Non
             counts["vehicle_datagrams"] += 1
             gcs.receive(data, now)  # the loop sends first
             items = split(data)
-            if any(type(it) is Frame and it.msgid in VEHICLE_INTEREST for it in items):
+            if any(type(it) is Frame and it.msgid in GUARD_INTEREST for it in items):
                 guard.process([VehicleDatagram(now, t_ns, items)])
                 flush(now)
         # the vehicle's truth against what the GCS asks for, at each telemetry sample time
@@ -627,10 +633,15 @@ def _summarise(flight, gcs, guard, obs, log_lines, counts, rewrites_by_kind, tra
         d = by_kind.setdefault(a["kind"], {"attack": 0, "aud": 0})
         d[a["type"]] += 1
     vc = vehicle.counters
+    docs = [guard.summary(v) for v in guard.vehicles.values()]
+    echo = docs[0].get("echo") if docs else None
+    mm = docs[0].get("model_mismatch") if docs else None
+    mm_t = [ev.get("t_vehicle") for ev in obs.events if ev["event"] == "model_mismatch"]
     return {
         "end": reason,
         "sim_s": round(vehicle.t, 3),
         "fly_s": round((gcs.t_land or vehicle.t) - (gcs.t_fly or vehicle.t), 3),
+        "t_fly": None if gcs.t_fly is None else round(gcs.t_fly, 4),
         "flight_s": round((gcs.t_done or vehicle.t) - (gcs.t_takeoff or 0.0), 3),
         "samples_estimated": obs.samples,
         "false_attack_flags": sum(1 for a in alarms if a["type"] == "attack"),
@@ -662,6 +673,11 @@ def _summarise(flight, gcs, guard, obs, log_lines, counts, rewrites_by_kind, tra
                  "setpoints_ignored": vc.get("setpoints_ignored", 0), "diverged": vc.get("diverged", 0),
                  "mode_last": vehicle.mode, "armed_last": vehicle.armed},
         "segments_flown": len(gcs.seg_starts),
+        # the vehicle's echo (proxy/echo.py) and the model-mismatch verdict on it (proxy/mismatch.py)
+        "echo": None if echo is None else {k: echo[k] for k in ("echoes", "matched", "mismatched", "timing",
+                                                                 "withdrawn", "first_mismatch_t")},
+        "model_mismatch_t": None if not mm_t or mm_t[0] is None else round(mm_t[0], 4),
+        "model_mismatch": mm,
         "attacker": None if relay is None else relay.counters["setpoints_tampered"],
         **({} if relay is None else {"attack": _attack_record(relay.attack)}),
     }

@@ -17,22 +17,28 @@ from typing import Optional
 
 import numpy as np
 
+from mavguard.proxy.mismatch import reported_flag
+
 __all__ = ["Recorder", "Recording"]
 
 
 class Recording:
-    """One flight's record as arrays: ``t``, ``p`` (m x 3), ``v`` (m x 3), ``flag``,
-    ``r``, ``armed`` (bool), ``start`` (bool: the estimator (re)started at this sample),
+    """One flight's record as arrays: ``t``, ``p`` (m x 3), ``v`` (m x 3), ``flag``
+    (as the guard reports it: proxy/mismatch.py), ``engine_flag`` (the engine's own), ``echo``
+    (bool: the echo's evidence of a changed setpoint stands), ``r``, ``armed`` (bool),
+    ``start`` (bool: the estimator (re)started at this sample),
     ``sent`` [(t, Reference)], ``model`` (the guard's VehicleModel), ``envelope``,
     ``sigma`` (the noise the guard was told: sigma_p, sigma_v), ``design`` (its lag-aware
     filter's LagAwareDesign), ``u_max`` (its limit on the correction)."""
 
     def __init__(self, t, p, v, flag, r, armed, start, sent, model, envelope, sigma, warmup, design=None,
-                 u_max=150.0):
+                 u_max=150.0, engine_flag=None, echo=None):
         self.t, self.p, self.v = t, p, v
         self.flag, self.r, self.armed, self.start = flag, r, armed, start
         self.sent, self.model, self.envelope, self.sigma, self.warmup = sent, model, envelope, sigma, warmup
         self.design, self.u_max = design, u_max
+        self.engine_flag = flag if engine_flag is None else engine_flag
+        self.echo = np.zeros(len(t), bool) if echo is None else echo
 
     def __len__(self) -> int:
         return len(self.t)
@@ -61,6 +67,8 @@ class Recorder:
         self._p: list = []
         self._v: list = []
         self._flag: list = []
+        self._engine_flag: list = []
+        self._echo: list = []
         self._r: list = []
         self._armed: list = []
         self._start: list = []
@@ -88,9 +96,19 @@ class Recorder:
         self._t.append(float(smp.t))
         self._p.append(smp.p)
         self._v.append(smp.v)
-        self._flag.append(int(out.flag))
+        # the flag as the guard reports it (without the attack part of a model mismatch), the
+        # engine's own, and whether the vehicle's echo shows a changed setpoint (proxy/echo.py)
+        self._flag.append(int(reported_flag(self.estimators, v.sysid, out.flag)))
+        self._engine_flag.append(int(out.flag))
+        self._echo.append(self._echo_evidence(v))
         self._r.append(float(out.r))
         self._armed.append(started is None or out.t - started >= self.warmup - 1e-9)
+
+    def _echo_evidence(self, v) -> bool:
+        stage = getattr(self.estimators, "mismatch", None)
+        echo = None if stage is None else stage.echo_stage
+        st = None if echo is None else echo._st.get(v.sysid)
+        return bool(st is not None and st.evidence)
 
     def forwarded(self, v, sp, wall: float) -> None:
         ref, _ = sp.sent_interpretation(v.autopilot)
@@ -109,4 +127,4 @@ class Recorder:
         return Recording(a(self._t, float), a(self._p, float).reshape(-1, 3), a(self._v, float).reshape(-1, 3),
                          a(self._flag, int), a(self._r, float), a(self._armed, bool), a(self._start, bool),
                          list(self._sent), self.model, self.envelope, self.sigma, self.warmup, self.design,
-                         self.u_max)
+                         self.u_max, a(self._engine_flag, int), a(self._echo, bool))
