@@ -22,8 +22,11 @@ the detector's warm-up until the evidence is gone):
   newest was stamped at or after the episode's first sample: the vehicle flies exactly what
   the guard sent, so the model is wrong: "model mismatch";
 * **pending** -- covered so far, but no echo yet stamped at or after the episode's start
-  (the echo comes every 1 / rate s, a round trip late): the flag and the compensation wait
-  for it, at most ``wait`` vehicle s, after which the episode is uncovered.
+  (the echo comes every 1 / rate s, a round trip late): the attack flag waits for it, at most
+  ``wait`` vehicle s, after which the episode is uncovered; the compensation does not wait
+  (a correction held for one echo period at an attack's onset doubled the demo's Upsilon_p
+  over its first 10 s), so a wrong model is corrected on until its first verdict, about
+  0.1 s.
 
 The first clean episode gives the verdict: a ``model_mismatch`` event (WARNING, STATUSTEXT,
 ``/guard/events``), ``model_mismatch`` in the vehicle's summary (``/guard/status``, the
@@ -49,9 +52,8 @@ from .vehicle import VehicleState
 
 __all__ = ["MismatchStage", "reported_flag", "WITHHELD"]
 
-#: what ``Estimator.withheld`` says while the verdict stands, and while an episode waits
+#: what ``Estimator.withheld`` says while the verdict stands
 WITHHELD = "model mismatch"
-PENDING = "model check: waiting for the echo"
 
 
 def reported_flag(estimators, sysid: int, flag: int) -> int:
@@ -162,12 +164,10 @@ class MismatchStage:
                 self._judge(v, est, st, t, started)
             if st.episode == "mismatch" and out.flag in (1, 3):
                 st.suppressed_s += dt
-        withheld = None
-        if st.verdict_t is not None or st.episode == "mismatch":
-            withheld = WITHHELD
-        elif st.episode == "pending":
-            withheld = PENDING
-        est.withheld = withheld
+        # while an episode waits for the echo the correction goes on (the attack is not ruled
+        # out, and an attack that began after the last echo is corrected from its first
+        # sample); only its alert waits
+        est.withheld = WITHHELD if st.verdict_t is not None or st.episode == "mismatch" else None
 
     def _judge(self, v: VehicleState, est, st: _State, t: float, started: Optional[float]) -> None:
         t_ev = st.episode_t

@@ -16,7 +16,7 @@ import pytest
 
 from mavguard.proxy.detect import Estimator, Estimators
 from mavguard.proxy.echo import EchoStage
-from mavguard.proxy.mismatch import PENDING, WITHHELD, MismatchStage, reported_flag
+from mavguard.proxy.mismatch import WITHHELD, MismatchStage, reported_flag
 
 
 class _Guard:
@@ -124,7 +124,8 @@ def test_an_echo_that_shows_tampering_keeps_it_an_attack_also_after_a_mismatch()
 def test_pending_waits_for_the_next_echo_and_an_echo_that_stops_leaves_the_models_verdict():
     r = _Rig()
     r.echoes(0.0, 3.0)
-    assert r.step(3.05, 1) == 0 and r.est.withheld == PENDING  # the next echo is due at 3.1
+    # the next echo is due at 3.1: the alert waits for it, the correction does not
+    assert r.step(3.05, 1, compensating=True) == 0 and r.est.withheld is None and r.est.compensating
     r.echoes(3.1, 3.1)
     assert r.step(3.12, 1) == 0 and r.est.withheld == WITHHELD
     r = _Rig()
