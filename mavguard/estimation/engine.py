@@ -65,7 +65,7 @@ from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
 from .noise import NoiseEstimate
-from .velloop import VelocityLoop
+from .velloop import GRAVITY, VelocityLoop, filtered_derivative_step
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -205,6 +205,8 @@ class Engine:
         # at its last sample and those sent since
         self._loop_ref: Optional[Reference] = None
         self._loop_events: list = []
+        self._trk = None  # (t, v, v'_f) of the last sample ``track`` saw
+        self._seed_vd = None  # v'_f to start the loop with after ``resync``
         self._events: list = []  # (vehicle time, setpoint) sent since the last sample
         self._reset_validity()
         if config.sigma_p > 0 or config.sigma_v > 0:
@@ -424,7 +426,12 @@ class Engine:
             start, changes = self._loop_changes(lt, t)
             return self.loop.step(t - lt, x, terms if start is None else start, changes)
         start, _ = self._loop_changes(t, t)  # every setpoint arrived by now: the latest is in force
-        return self.loop.start(x, terms if start is None else start)
+        c = self.loop.start(x, terms if start is None else start)
+        if self._seed_vd is not None:  # resync: the vehicle's D term as tracked
+            loop = self.loop
+            loop.vd, self._seed_vd = self._seed_vd, None
+            c = loop.c = (loop.I - loop.kd * loop.vd) * loop.on_last
+        return c
 
     def _loop_changes(self, t0: float, t: float) -> tuple:
         """The setpoints the vehicle's loop flew between its samples at ``t0`` and ``t``:
@@ -449,6 +456,58 @@ class Engine:
         self._loop_events = keep
         self._loop_ref = last if changes else ref0
         return (None if ref0 is None else of(ref0)), changes
+
+    def track(self, t: float, v) -> None:
+        """A telemetry sample while the estimator waits and the vehicle flies a setpoint the
+        guard may not know (another mode, a failsafe): only the velocity's filtered
+        derivative (15.2) follows it, so that ``resync`` has the vehicle's D term."""
+        if self.loop is None:
+            return
+        v = np.asarray(v, dtype=float)
+        if not math.isfinite(v[0] + v[1] + v[2]):
+            return
+        trk = self._trk
+        if trk is None or not 0.0 < t - trk[0] <= self.cfg.max_gap:
+            self._trk = (t, v, np.zeros(3))
+            return
+        h = t - trk[0]
+        self._trk = (t, v, filtered_derivative_step(trk[2], self.loop.alpha(h), trk[1], v, h))
+
+    def resync(self, t_e: float, vel_sp, acc_sp, a_ff, t: float, v) -> Optional[np.ndarray]:
+        """Start the velocity loop again from the vehicle's own report of its controller run
+        at ``t_e`` (POSITION_TARGET_LOCAL_NED: ``vel_sp``, ``acc_sp``, NaN where absent), with
+        ``a_ff`` the acceleration feed-forward of the setpoint in force then, at the sample
+        (``t``, ``v``) the estimator starts on: the integrator by (15.7), carried on to ``t``
+        by (15.3), the derivative filter where ``track`` left it.  The next ``step`` starts
+        the loop on it (``VelocityLoop.start`` keeps I).  Returns I (None: no loop)."""
+        loop = self.loop
+        if loop is None:
+            return None
+        v = np.asarray(v, dtype=float)
+        vel_sp, acc_sp = np.asarray(vel_sp, dtype=float), np.asarray(acc_sp, dtype=float)
+        trk = self._trk
+        if trk is not None and 0.0 < t - trk[0] <= self.cfg.max_gap:
+            t0, v0, vd0 = trk
+            h = t - t0
+            vd = filtered_derivative_step(vd0, loop.alpha(h), v0, v, h)
+            s = min(max((t_e - t0) / h, 0.0), 1.0)
+            v_e, vd_e = v0 + s * (v - v0), vd0 + s * (vd - vd0)
+        else:
+            vd = vd_e = np.zeros(3)
+            v_e = v
+        I_e = loop.integrator_from_report(vel_sp, acc_sp, a_ff, v_e, vd_e)
+        # (15.3) from the report's run to the sample, the trapezoid on the report's setpoint
+        I_t = I_e + loop.ki * (0.5 * (t - t_e)) * ((vel_sp - v_e) + (vel_sp - v))
+        I = loop.I.copy()
+        ok = np.isfinite(I_t)
+        I[ok] = I_t[ok]
+        if not (math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1])):
+            I[0] = I[1] = 0.0  # no horizontal velocity loop: resetIntegralXY
+        I[2] = min(max(I[2], -GRAVITY), GRAVITY)
+        loop.I = I
+        self._loop_t = None  # the loop starts at the next step, on this I
+        self._seed_vd = vd
+        return I
 
     def coast(self, t: float, p, v) -> None:
         """A telemetry sample while the estimator is paused and the vehicle still flies

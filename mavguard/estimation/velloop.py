@@ -173,6 +173,16 @@ class VelocityLoop:
         self.c = self.I * on
         return self.c
 
+    def integrator_from_report(self, vel_sp, acc_sp, a_ff, v, vd) -> np.ndarray:
+        """The vehicle's integrator from its own report of one controller run (docs/theory.md
+        15.7): PX4's POSITION_TARGET_LOCAL_NED carries the run's velocity setpoint (after
+        ``_positionControl`` and its limits) and acceleration setpoint (after
+        ``_velocityControl``, I taken before that run's update), so
+        I = a_sp - a_ff - kv (v_sp - v) + kd v'_f with the state of that run; NaN on an axis
+        whose report has no velocity or acceleration setpoint (no velocity loop there)."""
+        vel_sp, acc_sp = np.asarray(vel_sp, float), np.asarray(acc_sp, float)
+        return acc_sp - np.asarray(a_ff, float) - self.kv * (vel_sp - np.asarray(v, float)) + self.kd * np.asarray(vd, float)
+
     def step(self, h: float, x: np.ndarray, terms: tuple, changes=()) -> np.ndarray:
         """Advance (15.2), (15.3) over a step of ``h`` to sample ``x`` with the setpoint in
         force ``terms``; returns c of (15.1) at the sample.

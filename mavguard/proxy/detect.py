@@ -34,10 +34,54 @@ import time
 from collections import deque
 from typing import Callable, Optional
 
+import numpy as np
+
 from .autopilot import interpret_setpoint
 from .vehicle import VehicleState
 
-__all__ = ["DetectStage", "Estimator", "Estimators"]
+__all__ = ["DetectStage", "Estimator", "Estimators", "report_shows"]
+
+#: the pause reason while the estimator waits for the vehicle's report of the setpoint in force
+AWAIT = "waiting for the vehicle's report of the setpoint in force"
+#: vehicle s: a report stream is live when a report came within this long (two periods of the
+#: 1 Hz POSITION_TARGET_LOCAL_NED PX4 streams by default; the echo stage asks for 10 Hz), and a
+#: start waits at most this long for one that shows a setpoint sent (docs/theory.md 15.7)
+REPORT_STREAM = 2.0
+#: time_boot_ms is truncated to the ms
+STAMP = 0.001
+#: float32's unit roundoff: a local setpoint reaches the report through float32 roundings only
+F32_EPS = 2.0 ** -24
+#: a global setpoint's local position as the guard computes it against the vehicle's own
+#: (docs/proxy.md, "The conversion and its error"; docs/echo.md), horizontal and vertical [m]
+GLOBAL_BOUND = np.array((0.0115, 0.0115, 0.0061))
+
+
+def report_shows(rep, sent, within: float):
+    """The setpoint sent (``sent``: (vehicle time, Reference), oldest first) that PX4's report
+    ``rep`` (t, position, velocity, acceleration; NaN where absent) shows in force, or None.
+    PX4 reports a setpoint's position as given (NaN without one); without a position, its
+    velocity setpoint is the setpoint's velocity; with neither, its acceleration setpoint is
+    the setpoint's (docs/mock_px4.md, "The echo").  Candidates: sent at most ``within``
+    (ref_timeout: an older one has stopped) before the report; the match is to float32's
+    resolution, a position also to a global frame's conversion bound."""
+    t_e, pos, vel, acc = rep
+    has_p = bool(np.isfinite(pos).all())
+    for t_f, ref in reversed(sent):
+        if t_f > t_e + STAMP:
+            continue
+        if t_f < t_e - within:
+            break
+        if ref.position is not None:
+            if has_p and np.all(np.abs(pos - ref.position)
+                                <= GLOBAL_BOUND + 2.0 * F32_EPS * np.maximum(np.abs(pos), 1.0)):
+                return ref
+            continue
+        if has_p:
+            continue
+        want, got = (ref.velocity, vel) if ref.velocity is not None else (ref.acceleration, acc)
+        if want is not None and np.all(np.abs(got - want) <= 2.0 * F32_EPS * np.maximum(np.abs(got), 1.0)):
+            return ref
+    return None
 
 
 class Estimator:
@@ -45,7 +89,7 @@ class Estimator:
 
     __slots__ = ("engine", "mode", "active", "started_t", "pause_reason", "out", "fail_open",
                  "healthy_since", "behind_since", "disabled_until", "errors", "error_times", "steps",
-                 "step_cost", "paused_samples", "withheld")
+                 "step_cost", "paused_samples", "withheld", "sent", "report", "report_t", "resync", "wait_since")
 
     def __init__(self, engine, mode: str):
         self.engine = engine
@@ -63,6 +107,13 @@ class Estimator:
         self.steps = 0
         self.paused_samples = 0  # samples handed over while paused (steps + these + errors: every sample)
         self.step_cost: deque = deque(maxlen=2000)
+        # the vehicle's own report of its controller (POSITION_TARGET_LOCAL_NED) and what it
+        # was sent, to start the velocity loop from what the vehicle does (docs/theory.md 15.7)
+        self.sent: deque = deque(maxlen=256)  # (vehicle time sent, Reference)
+        self.report = None  # the newest report: (t, position, velocity, acceleration), NaN where absent
+        self.report_t: Optional[float] = None
+        self.resync = True  # the next start waits for a report of the setpoint in force
+        self.wait_since: Optional[float] = None  # vehicle time the other start conditions held
         self.withheld: Optional[str] = None  # why compensation is off on this estimate (proxy/mismatch.py)
 
     @property
@@ -253,6 +304,7 @@ class Estimators:
             est.fail_open, est.healthy_since = old.fail_open, old.healthy_since
             est.disabled_until, est.errors, est.error_times = old.disabled_until, old.errors, old.error_times
             est.steps, est.step_cost, est.paused_samples = old.steps, old.step_cost, old.paused_samples
+            est.sent, est.report, est.report_t = old.sent, old.report, old.report_t
         self.by_sysid[sysid] = est
         return est
 
@@ -337,8 +389,11 @@ class DetectStage:
         est = self.estimators.by_sysid.get(v.sysid)
         if ref is None or est is None:
             return
+        t = v.clock.now(wall)
+        if t is not None:
+            est.sent.append((t, ref))
         try:
-            est.engine.forwarded(ref, v.clock.now(wall))
+            est.engine.forwarded(ref, t)
         except Exception as exc:  # noqa: BLE001 - the estimator must never take the link down
             self._error(v, est, exc, self.guard.clock())
 
@@ -366,8 +421,16 @@ class DetectStage:
             reason = "setpoints stopped"
             # the vehicle still flies the setpoint in force: its velocity loop integrates on
             est.engine.coast(smp.t, smp.p, smp.v)
+        if reason is None and not est.active:
+            reason = self._await_report(v, est, smp)
         if reason is not None:
             est.paused_samples += 1
+            track = getattr(est.engine, "track", None)  # (a replay's collecting pass has none)
+            if track is not None:
+                track(smp.t, smp.v)
+            if reason is not AWAIT:
+                # the vehicle may fly what the guard does not see: start again from its report
+                est.resync, est.wait_since = True, None
             self._pause(v, est, reason)
             return
         if not est.active:
@@ -413,6 +476,52 @@ class DetectStage:
             self._recover(v, est, now)
         if g._hooks["estimate"]:
             g.dispatch("estimate", v, out, smp)
+
+    # -- the vehicle's report of its controller ----------------------------------------
+    def echo(self, v: VehicleState, msg, wall: float) -> None:
+        """POSITION_TARGET_LOCAL_NED: what the vehicle's position controller ran on and made
+        of it (PX4: the setpoint's position as given, the velocity setpoint after the P loop
+        and its limits, the acceleration setpoint after the velocity PID; NaN, its type_mask
+        bit set, where not controlled)."""
+        est = self.estimators.by_sysid.get(v.sysid)
+        if est is None or msg.coordinate_frame != 1:  # MAV_FRAME_LOCAL_NED
+            return
+        m = msg.type_mask
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)
+        r = np.array([math.nan if m & (1 << i) else float(x) for i, x in enumerate(vals)])
+        t = msg.time_boot_ms / 1000.0
+        est.report, est.report_t = (t, r[:3], r[3:6], r[6:9]), t
+
+    def _await_report(self, v: VehicleState, est: Estimator, smp) -> Optional[str]:
+        """Before the estimator starts after a pause, while the vehicle reports its controller:
+        wait for a report made since the other start conditions held that shows a setpoint
+        the guard sent in force (``report_shows``), and start the velocity loop from it
+        (``Engine.resync``, docs/theory.md 15.7).  Over a pause the vehicle may have flown a
+        setpoint the guard does not see (PX4's offboard-loss failsafe after COM_OF_LOSS_T, a
+        mode its 1 Hz HEARTBEAT has not shown yet), and its integrator with it.  None: start
+        now; else the pause reason (``AWAIT``)."""
+        if not est.resync or getattr(est.engine, "loop", None) is None:
+            return None
+        t = smp.t
+        if est.wait_since is None:
+            est.wait_since = t
+        if est.report_t is None or t - est.report_t > REPORT_STREAM:
+            est.resync = False  # no report streaming: start on the integrator held (section 15)
+            return None
+        rep = est.report
+        if rep[0] >= est.wait_since - STAMP:
+            ref = report_shows(rep, est.sent, self.guard.opts.ref_timeout)
+            if ref is not None:
+                a_ff = ref.acceleration if ref.acceleration is not None else np.zeros(3)
+                est.engine.resync(rep[0], rep[2], rep[3], a_ff, t, smp.v)
+                est.resync = False
+                return None
+        if t - est.wait_since > REPORT_STREAM:
+            est.resync = False  # reports that show no setpoint sent: start as before
+            self.guard.event("estimator_unsynced", "estimator started without the vehicle's report of the "
+                             "setpoint in force", "info", v)
+            return None
+        return AWAIT
 
     def _apply_model(self, v: VehicleState, est: Estimator) -> Estimator:
         """A vehicle model that waited for the estimator to be idle, or for its build: in
