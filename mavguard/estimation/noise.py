@@ -68,6 +68,22 @@ def held_value(anchor: tuple) -> float:
     return window_bound(s0, n0) * (1.0 + HOLD_SE * MEDIAN_SE / math.sqrt(n0))
 
 
+def median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a non-empty 1-D array, bit for bit (the order statistics
+    by one partition, the middle two averaged as np.median averages them, NaN if any
+    value is NaN), without np.median's generic machinery: a third of its cost on the
+    noise estimate's windows, which the batch path takes twice a second of flight."""
+    n = a.shape[0]
+    k = n // 2
+    if n % 2:
+        q = np.partition(a, (k, n - 1))
+        mid = q[k]
+    else:
+        q = np.partition(a, (k - 1, k, n - 1))
+        mid = (q[k - 1] + q[k]) / 2.0
+    return float(mid) if q[n - 1] == q[n - 1] else math.nan  # NaNs sort last
+
+
 def second_differences(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     """d of the module doc for each interior sample of rows (T: m, X: m x k): (m - 2) x k."""
     h1 = (T[1:-1] - T[:-2])[:, None]
@@ -144,8 +160,8 @@ class NoiseEstimate:
         n = len(self.d_p)
         if n < self.min_count:
             return False
-        s_p = float(np.median(np.fromiter(self.d_p, float, n))) / MEDIAN_ABS_NORMAL
-        s_v = float(np.median(np.fromiter(self.d_v, float, n))) / MEDIAN_ABS_NORMAL
+        s_p = median(np.fromiter(self.d_p, float, n)) / MEDIAN_ABS_NORMAL
+        s_v = median(np.fromiter(self.d_v, float, n)) / MEDIAN_ABS_NORMAL
         return self._estimate(s_p, s_v, n)
 
     def _estimate(self, s_p: float, s_v: float, n: int) -> bool:
@@ -203,8 +219,8 @@ class NoiseEstimate:
             if cols is None:
                 cols = [np.concatenate([np.fromiter(dq, float, n0), D[:, a:a + 3].ravel()])
                         for dq, a in ((self.d_p, 0), (self.d_v, 3))]
-            s_p = float(np.median(cols[0][total - n:total])) / MEDIAN_ABS_NORMAL
-            s_v = float(np.median(cols[1][total - n:total])) / MEDIAN_ABS_NORMAL
+            s_p = median(cols[0][total - n:total]) / MEDIAN_ABS_NORMAL
+            s_v = median(cols[1][total - n:total]) / MEDIAN_ABS_NORMAL
             if not saved:
                 saved = {k: getattr(self, k) for k in self._STATE}
             changed = self._estimate(s_p, s_v, n)
