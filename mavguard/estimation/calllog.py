@@ -30,6 +30,7 @@ v)``, None for a restart); ``to_calls(log) == calls`` element for element, to th
 from __future__ import annotations
 
 import math
+from itertools import chain
 from operator import itemgetter
 
 from dataclasses import dataclass
@@ -125,13 +126,17 @@ class CallLog:
                 ev_before.append(len(samples))
                 continue
             c0 = c[0]
-            if c0 is COAST or c0 == COAST:
+            if not isinstance(c0, str):  # a sample (t, p, v, ref, attitude): most calls
+                add_sample(c)
+                add_seq(c[3])
+                continue
+            if c0 == COAST:
                 ev_x[len(ev_t)] = (*c[2], *c[3])
                 ev_t.append(float(c[1]))
                 ev_obj.append(COAST)
                 ev_before.append(len(samples))
                 continue
-            if c0 is FORWARDED or c0 == FORWARDED:
+            if c0 == FORWARDED:
                 te = c[2] if len(c) > 2 else None
                 ev_t.append(nan if te is None else float(te))
                 ev_obj.append(c[1])
@@ -147,16 +152,19 @@ class CallLog:
         no_att = _NAN6
         att = [no_att if a is None else a[:6] for a in map(itemgetter(4), samples)]
         nan3 = _NAN3
+        m = len(samples)
         log = cls(np.array([nan3 if r.position is None else r.position for r in rows], dtype=float).reshape(-1, 3),
                   np.array([nan3 if r.velocity is None else r.velocity for r in rows], dtype=float).reshape(-1, 3),
                   np.array([nan3 if r.acceleration is None else r.acceleration for r in rows],
                            dtype=float).reshape(-1, 3),
                   np.array([np.nan if r.yaw is None else float(r.yaw) for r in rows]),
                   np.array(list(map(itemgetter(0), samples)), dtype=float),
-                  np.array(list(map(itemgetter(1), samples)), dtype=float).reshape(-1, 3),
-                  np.array(list(map(itemgetter(2), samples)), dtype=float).reshape(-1, 3),
-                  np.array(att, dtype=float).reshape(-1, 6),
-                  np.array([pos[id(r)] for r in map(itemgetter(3), samples)], dtype=np.int64),
+                  # the samples' 3- and 6-tuples flattened into one float array each: the
+                  # same float64 values as np.array of the tuples, in half the time
+                  _flat(map(itemgetter(1), samples), m, 3),
+                  _flat(map(itemgetter(2), samples), m, 3),
+                  _flat(att, m, 6),
+                  np.array(list(map(pos.__getitem__, map(id, map(itemgetter(3), samples)))), dtype=np.int64),
                   np.array(ev_t, dtype=float),
                   np.array([RESTART if r is None else COAST_REF if r is COAST else pos[id(r)] for r in ev_obj],
                            dtype=np.int64),
@@ -184,6 +192,15 @@ class CallLog:
                 out.append((float(self.t[k]), tuple(float(x) for x in self.p[k]),
                             tuple(float(x) for x in self.v[k]), self.reference(int(self.ref[k])), self.attitude(k)))
         return out
+
+
+def _flat(rows, m: int, n: int) -> np.ndarray:
+    """``m`` rows of ``n`` numbers each as an (m, n) float array (a row of another length
+    raises ValueError, as np.array of ragged rows does)."""
+    rows = list(rows)
+    if any(map(n.__ne__, map(len, rows))):
+        raise ValueError(f"rows of {n} expected")
+    return np.fromiter(chain.from_iterable(rows), float, m * n).reshape(m, n)
 
 
 def in_force_or(fwd, gcs):
