@@ -222,12 +222,17 @@ class Guard:
         for fn in self._hooks[hook]:
             try:
                 fn(*args)
-            except Exception as exc:  # a stage's bug must not stop the others or the link
-                self.counters["stage_errors"] += 1
-                name = f"{type(getattr(fn, '__self__', fn)).__name__}.{hook}"
-                if name not in self._stage_error_logged:
-                    self._stage_error_logged.add(name)
-                    self.log({"event": "stage_error", "stage": name, "error": repr(exc)})
+            except Exception:  # a stage's bug must not stop the others or the link
+                self._stage_failed(fn, hook)
+
+    def _stage_failed(self, fn, hook: str) -> None:
+        """A stage's hook raised (called in its ``except``): counted, logged once per hook."""
+        exc = sys.exc_info()[1]
+        self.counters["stage_errors"] += 1
+        name = f"{type(getattr(fn, '__self__', fn)).__name__}.{hook}"
+        if name not in self._stage_error_logged:
+            self._stage_error_logged.add(name)
+            self.log({"event": "stage_error", "stage": name, "error": repr(exc)})
 
     def log(self, obj: dict) -> None:
         """One structured (JSON) log line on stderr."""
@@ -436,13 +441,24 @@ class Guard:
 
     def _run_waiting(self, now: float, force: bool = False) -> None:
         waiting = self._waiting
-        wait_all = self.use_attitude and not force
-        for sysid in list(waiting):
-            if wait_all:
-                # wait (briefly) only for an ATTITUDE stream that exists and lags this sample
-                att = self.vehicles[sysid].attitude
-                if att is not None and not (att.t >= waiting[sysid].t or now >= self._wait_deadline[sysid]):
-                    continue
+        if self.use_attitude and not force:
+            # wait (briefly) only for an ATTITUDE stream that exists and lags this sample;
+            # which samples are due is decided before any is handed on (handing one on
+            # changes no other vehicle's attitude, sample or deadline)
+            vehicles, deadline = self.vehicles, self._wait_deadline
+            due = None
+            for sysid, smp in waiting.items():
+                att = vehicles[sysid].attitude
+                if att is None or att.t >= smp.t or now >= deadline[sysid]:
+                    if due is None:
+                        due = [sysid]
+                    else:
+                        due.append(sysid)
+            if due is None:
+                return
+        else:
+            due = list(waiting)
+        for sysid in due:
             self._dispatch_sample(sysid)
 
     def _dispatch_sample(self, sysid: int) -> None:
@@ -459,7 +475,11 @@ class Guard:
             if best is not None:
                 smp.attitude = best.at(smp.t)
                 smp.att_t = best.t
-        self.dispatch("sample", v, smp)
+        for fn in self._hooks["sample"]:  # dispatch("sample", v, smp), without its *args
+            try:
+                fn(v, smp)
+            except Exception:  # a stage's bug must not stop the others or the link
+                self._stage_failed(fn, "sample")
 
     def idle(self, now: float) -> None:
         """Deadlines and periodic work when no event came (called by the loop)."""
