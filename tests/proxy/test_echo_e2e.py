@@ -160,3 +160,20 @@ def test_recording_shows_the_echo_evidence_apart_from_the_models(flights):
     assert all(r["evidence"] for r in standing)
     # the model's flag is there too, on its own channel and its own clock
     assert any(r["flag"] in (1, 3) for r in flag)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_an_attack_the_echo_shows_is_never_taken_for_a_model_mismatch(flights, autopilot):
+    """proxy/mismatch.py: the model's attack evidence with an echo that shows the change stays
+    an attack, through the real stack; the untampered flight says no mismatch either."""
+    for tampered in (True, False):
+        res = flights(autopilot, tampered)
+        events = [doc for _, _, doc in iter_mcap_records(res["dir"] / "g.mcap", topics=["/guard/events"])]
+        assert not [e for e in events if e.get("kind") == "model_mismatch"]
+        assert not any("MODEL MISMATCH" in str(s) for s in res["statustext"])
+        mm = res["guard"]["vehicles"]["1"]["model_mismatch"]
+        assert not mm["standing"] and mm["episodes"]["mismatch"] == 0 and mm["suppressed_s"] == 0.0
+        if tampered:  # the model flagged it, and it was reported as an attack
+            assert mm["episodes"]["attack"] >= 1
+            assert not any(r.get("withheld") for r in res["flag_records"])
+            assert any("attack" in str(s).lower() for s in res["statustext"])
