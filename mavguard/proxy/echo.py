@@ -52,7 +52,9 @@ when a HEARTBEAT shows the vehicle left its setpoint mode within a second of the
 start (its own mode change), ``echo_timing`` (WARNING) once per episode of timing verdicts;
 per vehicle
 ``echo`` in the summary and ``/guard/status``; one ``/guard/echo`` document per echo
-in the MCAP and the live view (``channels.echo``).
+in the MCAP and the live view (``channels.echo``).  ``coverage`` says what the judged echoes
+show about a span of vehicle time (tampered, clean, pending, uncovered): the mismatch stage's
+evidence that the vehicle flew what the guard sent (proxy/mismatch.py).
 """
 
 from __future__ import annotations
