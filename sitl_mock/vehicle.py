@@ -197,6 +197,9 @@ class Vehicle(Commands, Telemetry):
         self.rtl_phase = ""
         self.takeoff_goal: Optional[Vec3] = None
         self._stopped_by_timeout = False
+        # PX4: the offboard-loss fallback in force, the user's intended mode still OFFBOARD
+        # (failsafe framework: the mode fallback clears when the offboard signal is back)
+        self._offboard_fallback: Optional[str] = None
         self._enter_mode(self.mode, announce=False)
         if self.face.behaviour(self.mode) == "external":
             self.last_external_t = 0.0  # booted in OFFBOARD: setpoints due within COM_OF_LOSS_T
@@ -346,6 +349,18 @@ class Vehicle(Commands, Telemetry):
         prm = self.params
         beh = self.face.behaviour(self.mode)
         # setpoint loss
+        fb = self._offboard_fallback
+        if fb is not None:
+            # PX4 (commander/failsafe/framework.cpp FailsafeBase::checkFailsafe, removeAction):
+            # the mode fallback is added with ClearCondition::WhenConditionClears, so the first
+            # setpoint that clears offboard_control_signal_lost (offboardCheck.cpp) removes it and
+            # the vehicle flies the intended mode, OFFBOARD, again without a mode command
+            if not self.armed or self.mode != fb:
+                self._offboard_fallback = None
+            elif self.last_external_t is not None and t - self.last_external_t <= prm.get("COM_OF_LOSS_T"):
+                self._offboard_fallback = None
+                self._enter_mode("offboard")
+                beh = self.face.behaviour(self.mode)
         if beh == "external":
             if isinstance(self.face, Px4Face):
                 loss = prm.get("COM_OF_LOSS_T")
@@ -473,6 +488,7 @@ class Vehicle(Commands, Telemetry):
         self.statustext("Failsafe: no offboard signal, switching to %s" % target.upper(),
                         M.MAV_SEVERITY_WARNING)
         self._enter_mode(target)
+        self._offboard_fallback = target
 
     def _guided_stop(self, why: str, announce: bool = False) -> None:
         s = self.plant.state
@@ -528,6 +544,7 @@ class Vehicle(Commands, Telemetry):
             self.mode = mode
             self.ramp = None
             return M.MAV_RESULT_ACCEPTED
+        self._offboard_fallback = None  # the user's own mode now (PX4: a new intended mode)
         if mode != self.mode:
             self._enter_mode(mode)
         return M.MAV_RESULT_ACCEPTED

@@ -172,6 +172,25 @@ def test_px4_offboard_loss_falls_back_to_hold_after_com_of_loss_t():
     assert any("offboard" in m.text for m in g.inbox if m.get_type() == "STATUSTEXT")
 
 
+def test_px4_offboard_loss_clears_when_the_setpoints_come_back():
+    # PX4's failsafe framework removes the mode fallback when its condition clears: the
+    # vehicle flies OFFBOARD again without a mode command; a mode the user asks for ends it
+    g = Ground(px4(airborne=True, initial_position=(0, 0, -5)))
+    g.setpoint(POS_ONLY, pos=(1, 0, -5))
+    assert g.command(176, 1, 6) == M.MAV_RESULT_ACCEPTED
+    g.run(1.2)
+    assert g.v.mode == "hold"
+    g.setpoint(POS_ONLY, pos=(2, 0, -5))
+    g.run(0.02)
+    assert g.v.mode == "offboard" and g.v.external.position == (2, 0, -5)
+    g.run(1.2)
+    assert g.v.mode == "hold"
+    assert g.command(176, 1, 4, 3) == M.MAV_RESULT_ACCEPTED  # the user's HOLD
+    g.setpoint(POS_ONLY, pos=(3, 0, -5))
+    g.run(0.1)
+    assert g.v.mode == "hold"
+
+
 def test_px4_type_masks():
     v = px4(airborne=True, initial_position=(0, 0, -5))
     g = Ground(v)
