@@ -197,3 +197,34 @@ def test_once_said_an_uncovered_episode_is_no_attack_but_a_tampered_one_is():
     r.step(6.6)
     r.echoes(6.7, 6.7, "mismatch")
     assert r.step(6.8, 1) == 1
+
+
+def test_the_status_line_says_the_mismatch_and_the_flag_without_its_attack_part():
+    from mavguard.proxy.status import StatusStage
+
+    r = _Rig()
+    r.echoes(0.0, 5.0)
+    r.step(4.0, 1)
+    lines: list = []
+    st = StatusStage(r.ests, 1.0, write=lines.append)
+    v = SimpleNamespace(sysid=1, name="px4", mode="offboard")
+
+    class G:
+        vehicles = {1: v}
+        counters = {"fail_open_events": 0}
+
+        def link_stats(self):
+            return {}
+
+        def summary(self, veh):
+            doc = {"telemetry_rate_hz": 50.0}
+            r.stage.describe(veh, doc)
+            return doc
+
+        def dispatch(self, hook, doc):
+            pass
+
+    st.attach(G())
+    doc = st.emit()
+    assert "| MODEL MISMATCH" in lines[0] and "flag 0 safe" in lines[0]
+    assert doc["vehicles"]["1"]["model_mismatch"]["standing"] is True
