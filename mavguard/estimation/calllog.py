@@ -40,7 +40,7 @@ import numpy as np
 
 from .model import Reference
 
-__all__ = ["CallLog", "COAST", "FORWARDED", "RESTART", "in_force_or", "take"]
+__all__ = ["CallLog", "CallRecorder", "COAST", "FORWARDED", "RESTART", "in_force_or", "take"]
 
 FORWARDED = "forwarded"  # the tag of a forwarded report in the list form (engine.FORWARDED)
 COAST = "coast"  # the tag of a coast in the list form; its ev_ref is COAST_REF
@@ -111,40 +111,23 @@ class CallLog:
     @classmethod
     def from_calls(cls, calls) -> "CallLog":
         """From ``Engine.run`` items (None: a restart).  References are tabled by identity."""
-        # one pass sorts the calls (a replay's are 100,000 and more); the columns are then
-        # taken by C-level maps and converted by one np.array each
-        samples: list = []
-        seq: list = []  # the reference of each sample and each report, in call order
-        ev_t, ev_obj, ev_before = [], [], []  # ev_obj: the report's reference, None for a restart
-        ev_x: dict = {}  # call index -> a coast's [p; v]
-        nan = np.nan
-        add_sample, add_seq = samples.append, seq.append
+        rec = CallRecorder()
         for c in calls:
             if c is None:
-                ev_t.append(nan)
-                ev_obj.append(None)
-                ev_before.append(len(samples))
-                continue
-            c0 = c[0]
-            if not isinstance(c0, str):  # a sample (t, p, v, ref, attitude): most calls
-                add_sample(c)
-                add_seq(c[3])
-                continue
-            if c0 == COAST:
-                ev_x[len(ev_t)] = (*c[2], *c[3])
-                ev_t.append(float(c[1]))
-                ev_obj.append(COAST)
-                ev_before.append(len(samples))
-                continue
-            if c0 == FORWARDED:
-                te = c[2] if len(c) > 2 else None
-                ev_t.append(nan if te is None else float(te))
-                ev_obj.append(c[1])
-                ev_before.append(len(samples))
-                add_seq(c[1])
+                rec.restart()
+            elif not isinstance(c[0], str):  # a sample (t, p, v, ref, attitude): most calls
+                rec.step(*c)
+            elif c[0] == COAST:
+                rec.coast(c[1], c[2], c[3])
+            elif c[0] == FORWARDED:
+                rec.forwarded(c[1], c[2] if len(c) > 2 else None)
             else:
-                add_sample(c)
-                add_seq(c[3])
+                rec.step(*c)
+        return rec.log()
+
+    @classmethod
+    def _from_columns(cls, rec: "CallRecorder") -> "CallLog":
+        samples, seq, ev_t, ev_obj, ev_before = rec.samples, rec.seq, rec.ev_t, rec.ev_obj, rec.ev_before
         # the table in order of first appearance (a dict keeps its keys' first insertion)
         first = {id(r): r for r in seq}
         pos = {k: i for i, k in enumerate(first)}
@@ -169,7 +152,7 @@ class CallLog:
                   np.array([RESTART if r is None else COAST_REF if r is COAST else pos[id(r)] for r in ev_obj],
                            dtype=np.int64),
                   np.array(ev_before, dtype=np.int64))
-        for i, x in ev_x.items():
+        for i, x in rec.ev_x.items():
             log.ev_x[i] = x
         log._refs = {i: r for i, r in enumerate(rows)}
         return log
@@ -192,6 +175,52 @@ class CallLog:
                 out.append((float(self.t[k]), tuple(float(x) for x in self.p[k]),
                             tuple(float(x) for x in self.v[k]), self.reference(int(self.ref[k])), self.attitude(k)))
         return out
+
+
+class CallRecorder:
+    """The engine's calls recorded as they are made, with the engine's signatures
+    (``step``, ``forwarded``, ``restart``, ``coast``): ``log()`` is the CallLog that
+    ``from_calls`` makes of the same calls in list form.  A replay's guard pass records
+    into one (``replay/run.py``), so its 100,000 and more calls are never a list of items
+    to sort again."""
+
+    __slots__ = ("samples", "seq", "ev_t", "ev_obj", "ev_before", "ev_x")
+
+    def __init__(self):
+        self.samples: list = []  # (t, p, v, ref, attitude), in call order
+        self.seq: list = []  # the reference of each sample and each report, in call order
+        self.ev_t: list = []  # the other calls: the time sent (NaN: None), a coast's t
+        self.ev_obj: list = []  # ... the report's reference, None for a restart, COAST
+        self.ev_before: list = []  # ... the samples before it
+        self.ev_x: dict = {}  # call index -> a coast's [p; v]
+
+    def __len__(self) -> int:
+        """The calls recorded."""
+        return len(self.samples) + len(self.ev_t)
+
+    def step(self, t, p, v, ref, attitude=None) -> None:
+        self.samples.append((t, p, v, ref, attitude))
+        self.seq.append(ref)
+
+    def forwarded(self, ref, t=None) -> None:
+        self.ev_t.append(math.nan if t is None else float(t))
+        self.ev_obj.append(ref)
+        self.ev_before.append(len(self.samples))
+        self.seq.append(ref)
+
+    def restart(self) -> None:
+        self.ev_t.append(math.nan)
+        self.ev_obj.append(None)
+        self.ev_before.append(len(self.samples))
+
+    def coast(self, t, p, v) -> None:
+        self.ev_x[len(self.ev_t)] = (*p, *v)
+        self.ev_t.append(float(t))
+        self.ev_obj.append(COAST)
+        self.ev_before.append(len(self.samples))
+
+    def log(self) -> CallLog:
+        return CallLog._from_columns(self)
 
 
 def _flat(rows, m: int, n: int) -> np.ndarray:

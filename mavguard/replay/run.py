@@ -20,8 +20,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..estimation.calllog import COAST, RESTART, CallLog
-from ..estimation.engine import FORWARDED, Engine
+from ..estimation.calllog import RESTART, CallLog, CallRecorder
+from ..estimation.engine import Engine
 from ..proxy.detect import DetectStage, Estimators
 from ..proxy.guard import Guard, GuardOptions
 from ..proxy.params import ParamsStage
@@ -42,30 +42,25 @@ class _Out:
     flag = 0
 
 
-class _Collect:
-    """Stands in for the engine during the pass through the guard: records its calls."""
+class _Collect(CallRecorder):
+    """Stands in for the engine during the pass through the guard: records its calls
+    (``CallRecorder``: as columns, the CallLog they make is ``log()``)."""
 
     def __init__(self, mode: str):
+        super().__init__()
         self.mode = mode
-        self.calls: list = []  # (t, p, v, ref, attitude) or None for a restart
         self.t: Optional[float] = None
         self.restarts = 0
 
     def step(self, t, p, v, ref, attitude=None):
-        self.calls.append((t, p, v, ref, attitude))
+        CallRecorder.step(self, t, p, v, ref, attitude)
         self.t = t
         return _Out
 
     def restart(self) -> None:
-        self.calls.append(None)
+        CallRecorder.restart(self)
         self.t = None
         self.restarts += 1
-
-    def forwarded(self, ref, t=None) -> None:
-        self.calls.append((FORWARDED, ref, t))
-
-    def coast(self, t, p, v) -> None:
-        self.calls.append((COAST, t, p, v))
 
 
 class _Events:
@@ -185,8 +180,8 @@ def guard_calls(stream, use_attitude: bool = True, config=None) -> tuple[dict, l
     vehicles = {}
     for sysid, v in guard.vehicles.items():
         est = estimators.get(sysid)
-        calls = est.engine.calls if est is not None else []
-        if v.autopilot is None and not calls:
+        calls = est.engine if est is not None else CallRecorder()
+        if v.autopilot is None and not len(calls):
             continue
         pauses, probs = {}, {}
         for e in ev.events:
@@ -196,7 +191,7 @@ def guard_calls(stream, use_attitude: bool = True, config=None) -> tuple[dict, l
                 pauses[e.get("reason", "?")] = pauses.get(e.get("reason", "?"), 0) + 1
             if e["event"] == "reference_unusable":
                 probs[e.get("reason", "?")] = probs.get(e.get("reason", "?"), 0) + 1
-        log = CallLog.from_calls(calls)
+        log = calls.log()
         vehicles[sysid] = VehicleCalls(sysid, v.name, log, {
             "telemetry_samples": v.samples,
             "estimated": len(log),  # the steps
