@@ -9,7 +9,12 @@ public forms.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import sys
+from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -19,6 +24,68 @@ from .validity import ModelError
 
 
 _SPURIOUS: dict = {}
+
+#: where the responses are kept across processes (``stored``); "" or "off": nowhere
+CACHE_ENV = "MAVGUARD_CACHE"
+_CODE: list = []  # the fingerprint of the code the responses come from, once per process
+
+
+def _code() -> str:
+    """What the responses depend on besides the configuration: the estimation modules'
+    source, numpy's and Python's versions and the machine; a change of any of them is
+    another key, so a stored response is never read by code it does not come from."""
+    if not _CODE:
+        import platform
+
+        h = hashlib.sha256()
+        for f in sorted(Path(__file__).parent.glob("*.py")):
+            h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+        h.update(f"{np.__version__} {sys.version} {platform.machine()}".encode())
+        _CODE.append(h.hexdigest())
+    return _CODE[0]
+
+
+def _name(engine) -> str:
+    return f"{engine.__module__}.{engine.__qualname__}"
+
+
+def _cache_dir() -> Optional[Path]:
+    where = os.environ.get(CACHE_ENV)
+    if where is not None:
+        return None if where in ("", "off") else Path(where)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "mavguard" / "responses"
+
+
+def stored(kind: str, key: tuple, compute) -> tuple:
+    """``compute()`` (a tuple of float arrays) for ``key``, kept in a file of the user's
+    cache (``$MAVGUARD_CACHE``, else ``$XDG_CACHE_HOME/mavguard/responses``, else
+    ``~/.cache/...``; "off": not kept): the pulse experiments cost a command 50-100 ms at
+    its first engine and are the same in every process for the same configuration and
+    code (``_code``), so a second process reads the same arrays back, bit for bit.  A file
+    that cannot be read or written is computed again, as without a cache."""
+    d = _cache_dir()
+    if d is None:
+        return compute()
+    name = hashlib.sha256(repr((kind, key, _code())).encode()).hexdigest()[:32]
+    path = d / f"{kind}-{name}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return tuple(z[f"a{i}"] for i in range(len(z.files)))
+    except (OSError, ValueError, KeyError):
+        pass
+    out = compute()
+    try:
+        import tempfile
+
+        d.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.part")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **{f"a{i}": np.asarray(a) for i, a in enumerate(out)})
+        os.replace(tmp, path)  # whole or not at all, whoever else writes it
+    except OSError:
+        pass
+    return out
 
 
 def spurious_response(engine, config, seconds: float = 4.0, channel: str = "accel") -> np.ndarray:
@@ -88,15 +155,19 @@ def noise_response(engine, config, seconds: float = 4.0) -> tuple:
     the GCS's do) on a vehicle at rest, with the error in the telemetry only; the chain
     is linear there (no envelope, no model-error allowance, no compensation).  Cached
     per configuration."""
-    from dataclasses import replace
     m = config.model
     key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
            m.structure, m.kp.tobytes(), m.kv.tobytes(), m.ki.tobytes(), m.kd.tobytes(), m.kd_lp,
            config.detector.tau, tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values()
                                              for k, v in g.items())))
     hit = _NOISE.get(key)
-    if hit is not None:
-        return hit
+    if hit is None:
+        hit = _NOISE[key] = stored("noise", key + (seconds, _name(engine)), lambda: _noise_response(engine, config, seconds))
+    return hit
+
+
+def _noise_response(engine, config, seconds: float) -> tuple:
+    from dataclasses import replace
     dt = 1.0 / config.rate
     warm, n = int(round(1.0 / dt)), int(round(seconds / dt))
     amp = 1e-3
@@ -122,8 +193,7 @@ def noise_response(engine, config, seconds: float = 4.0) -> tuple:
                 y = y + k * (row - y)
                 tot += y * y
         S.append(tot)
-    hit = _NOISE[key] = (S[0], S[1])
-    return hit
+    return S[0], S[1]
 
 
 def spurious_taps(engine, config, tail: float = 1e-3) -> np.ndarray:
@@ -135,11 +205,15 @@ def spurious_taps(engine, config, tail: float = 1e-3) -> np.ndarray:
            tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values() for k, v in g.items())))
     hit = _SPURIOUS.get(key)
     if hit is None:
-        H = np.abs(np.concatenate([spurious_response(engine, config),
-                                   spurious_response(engine, config, channel="rate")], axis=1))
-        total = H.sum(axis=0)
-        left = total[None] - np.cumsum(H, axis=0)  # what is left after each tap
-        ok = np.all(left <= tail * np.maximum(total, 1e-12)[None], axis=(1, 2))
-        n = int(np.argmax(ok)) + 1 if ok.any() else H.shape[0]
-        hit = _SPURIOUS[key] = np.ascontiguousarray(H[:n])
+        hit = _SPURIOUS[key] = stored("taps", key + (tail, _name(engine)), lambda: (_taps(engine, config, tail),))[0]
     return hit
+
+
+def _taps(engine, config, tail: float) -> np.ndarray:
+    H = np.abs(np.concatenate([spurious_response(engine, config),
+                               spurious_response(engine, config, channel="rate")], axis=1))
+    total = H.sum(axis=0)
+    left = total[None] - np.cumsum(H, axis=0)  # what is left after each tap
+    ok = np.all(left <= tail * np.maximum(total, 1e-12)[None], axis=(1, 2))
+    n = int(np.argmax(ok)) + 1 if ok.any() else H.shape[0]
+    return np.ascontiguousarray(H[:n])

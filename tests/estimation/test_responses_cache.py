@@ -1,0 +1,46 @@
+"""The pulse responses kept across processes (responses.stored): the same arrays back, bit
+for bit; another key, a damaged file or the cache off computes them again."""
+
+import numpy as np
+
+from mavguard.estimation import responses
+
+
+def _compute(calls):
+    def f():
+        calls.append(1)
+        return np.array([0.1, 1.0 / 3.0, -0.0]), np.arange(6.0).reshape(2, 3) * np.pi
+    return f
+
+
+def test_stored_reads_back_the_same_arrays(tmp_path, monkeypatch):
+    monkeypatch.setenv(responses.CACHE_ENV, str(tmp_path))
+    calls = []
+    a = responses.stored("t", (1, "x", b"\x00"), _compute(calls))
+    b = responses.stored("t", (1, "x", b"\x00"), _compute(calls))
+    assert len(calls) == 1
+    assert len(a) == len(b) == 2
+    for x, y in zip(a, b):
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+    responses.stored("t", (2, "x", b"\x00"), _compute(calls))  # another configuration
+    assert len(calls) == 2
+
+
+def test_a_damaged_file_is_computed_again(tmp_path, monkeypatch):
+    monkeypatch.setenv(responses.CACHE_ENV, str(tmp_path))
+    calls = []
+    responses.stored("t", (1,), _compute(calls))
+    (f,) = tmp_path.glob("t-*.npz")
+    f.write_bytes(b"not an npz")
+    a = responses.stored("t", (1,), _compute(calls))
+    assert len(calls) == 2 and a[1].shape == (2, 3)
+    responses.stored("t", (1,), _compute(calls))  # written again, whole
+    assert len(calls) == 2
+
+
+def test_off_keeps_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv(responses.CACHE_ENV, "off")
+    calls = []
+    responses.stored("t", (1,), _compute(calls))
+    responses.stored("t", (1,), _compute(calls))
+    assert len(calls) == 2
