@@ -16,7 +16,8 @@ produces.  Printed, in one run so that the ratios hold on a noisy machine:
 * the engine alone: ``Engine.run_log`` against ``Engine.step`` sample by sample;
 * the whole command (``mavguard replay FILE`` in a fresh interpreter, the report
   included) and the same interpreter's start (imports, no file): the command's
-  rate with and without it.
+  rate with and without it; the modules' bytecode cached, as an installed package
+  runs (``--no-bytecode-cache``: the environment as it is).
 """
 
 from __future__ import annotations
@@ -75,17 +76,34 @@ def _span(rep) -> float:
     return max(float(v.track.t[-1] - v.track.t[0]) for v in rep.vehicles.values() if v.track is not None)
 
 
-def _fresh(args: list) -> float:
-    """Wall seconds of a fresh interpreter running ``mavguard ARGS`` (best of 3)."""
+def _fresh_env(cached: bool) -> dict:
+    """The environment of the fresh interpreters.  ``cached``: with the modules' bytecode
+    written once and read at each start, as an installed package (pip compiles it) or a
+    checkout that may write its ``__pycache__`` runs; kept in a folder of its own under
+    the temporary directory (PYTHONPYCACHEPREFIX), not in the tree.  Without it, under
+    PYTHONDONTWRITEBYTECODE=1, every module changed since its bytecode was last written
+    is compiled again at every start (tens of ms for the estimation modules), and the
+    figure measures the checkout's history rather than the command."""
+    env = dict(os.environ)
+    if cached:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tempfile.gettempdir()) / "mavguard-bench-pycache")
+    return env
+
+
+def _fresh(args: list, env: dict) -> float:
+    """Wall seconds of a fresh interpreter running ``mavguard ARGS`` (best of 3, after one
+    untimed run that writes the bytecode when ``env`` caches it)."""
     best = None
-    for _ in range(3):
+    for i in range(4):
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, "-c", "import sys; from mavguard.cli import main; "
-                            "sys.exit(main(sys.argv[1:]))", *args], capture_output=True, text=True)
+                            "sys.exit(main(sys.argv[1:]))", *args], capture_output=True, text=True, env=env)
         w = time.perf_counter() - t0
         if r.returncode != 0:
             raise SystemExit(f"mavguard {' '.join(args)} exited {r.returncode}: {r.stderr[-500:]}")
-        best = w if best is None else min(best, w)
+        if i:
+            best = w if best is None else min(best, w)
     return best
 
 
@@ -96,6 +114,9 @@ def main(argv=None) -> int:
     ap.add_argument("--setpoint-rate", type=float, default=25.0, help="the GCS's setpoint rate [Hz] (default 25)")
     ap.add_argument("--file", help="replay this .tlog / .mcap instead of writing a flight")
     ap.add_argument("--repeat", type=int, default=3, help="replay() runs, the best is quoted (default 3)")
+    ap.add_argument("--no-bytecode-cache", action="store_true",
+                    help="time the command in the environment as it is (under PYTHONDONTWRITEBYTECODE=1 the "
+                         "changed modules compile at every start); default: their bytecode cached, as installed")
     args = ap.parse_args(argv)
     if args.minutes <= 0 or args.rate <= 0 or args.setpoint_rate <= 0 or args.repeat < 1:
         ap.error("--minutes, --rate, --setpoint-rate and --repeat must be positive")
@@ -165,9 +186,11 @@ def main(argv=None) -> int:
         print(f"engine ({rep.mode}): run_log {1e6 * t_run / n:.1f} us a sample, step {1e6 * t_step / n:.1f} us "
               f"a sample: step / run_log {t_step / t_run:.1f}x")
 
-    cmd = _fresh(["replay", str(path), "--no-progress"])
-    start = _fresh(["replay", "--help"])  # the same interpreter, imports and parser, no file
-    print(f"the command (mavguard replay FILE, fresh interpreter, best of 3): {cmd:.2f} s wall, "
+    env = _fresh_env(not args.no_bytecode_cache)
+    cmd = _fresh(["replay", str(path), "--no-progress"], env)
+    start = _fresh(["replay", "--help"], env)  # the same interpreter, imports and parser, no file
+    print(f"the command (mavguard replay FILE, fresh interpreter, best of 3, bytecode "
+          f"{'as the environment has it' if args.no_bytecode_cache else 'cached'}): {cmd:.2f} s wall, "
           f"{span / cmd:.0f}x real time; its start (mavguard replay --help): {start:.2f} s; "
           f"without it: {cmd - start:.2f} s, {span / (cmd - start):.0f}x real time")
     return 0
