@@ -228,3 +228,66 @@ def test_the_status_line_says_the_mismatch_and_the_flag_without_its_attack_part(
     doc = st.emit()
     assert "| MODEL MISMATCH" in lines[0] and "flag 0 safe" in lines[0]
     assert doc["vehicles"]["1"]["model_mismatch"]["standing"] is True
+
+
+def _wrong_model_config(tmp_path, line: str):
+    from mavguard.paths import shipped
+
+    base = open(shipped("guard.toml")).read()
+    anchor = "# kp = [6.0, 6.0, 6.0]\n"
+    assert base.count(anchor) == 1
+    path = tmp_path / "wrong.toml"
+    path.write_text(base.replace(anchor, anchor + line + "\n"))
+    return str(path)
+
+
+def _step_flight(seed: int = 3):
+    from mavguard.evaluate.flights import Flight, Segment
+
+    return Flight(index=0, seed=seed, vehicle="paper", autopilot="px4", duration=22.0, rate=25.0, phase=0.004,
+                  altitude=4.0, segments=[Segment("enter", 2.0), Segment("step", 4.0, vector=(3.0, 0.0, 0.0)),
+                                          Segment("hover", 2.0)])
+
+
+def test_a_wrong_model_is_said_once_in_status_statustext_and_recording_with_no_attack_flag(tmp_path):
+    """Issue 10's "wrong model", in process: the paper's vehicle, a guard told kp x2; the daemon's
+    guard against the mock in lockstep (its echo included), one 3 m step."""
+    from mavguard.evaluate.lockstep import fly
+    from mavguard.proxy.record import RecordStage
+    from mavguard.recording import iter_mcap_records
+
+    class Record(RecordStage):  # as the daemon wires its recorder: the estimators for /guard/flag
+        def bind(self, estimators, warmup):
+            self.estimators = estimators
+
+    rec = Record(str(tmp_path / "g.mcap"))
+    keep: dict = {}
+    res = fly(_step_flight(), config=_wrong_model_config(tmp_path, "kp = [12.0, 12.0, 12.0]"), stages=[rec],
+              keep=keep).result
+    t_step = res["t_fly"] + 2.0
+    assert res["model_mismatch_t"] is not None and t_step <= res["model_mismatch_t"] <= t_step + 2.0, res
+    assert res["false_attack_flags"] == 0
+    assert res["rewritten_setpoints"] + res["guard_setpoints"] <= 10  # corrected only until the verdict (~0.1 s)
+    said = [x for x in res["guard_statustext"] if "MODEL MISMATCH" in x[2]]
+    assert len(said) == 1 and said[0][1] == 4  # once, MAV_SEVERITY_WARNING
+    assert not [x for x in res["guard_statustext"] if "ATTACK on" in x[2] or "attack comp" in x[2]]
+    assert res["model_mismatch"]["standing"] and res["echo"]["mismatched"] == 0
+    events = [doc for _, _, doc in iter_mcap_records(tmp_path / "g.mcap", topics=["/guard/events"])]
+    assert [e["kind"] for e in events if e.get("kind", "").startswith("model_mismatch")] == ["model_mismatch"]
+    flags = [doc for _, _, doc in iter_mcap_records(tmp_path / "g.mcap", topics=["/guard/flag"])]
+    assert any(f.get("withheld") == "model mismatch" for f in flags)
+
+
+@pytest.mark.slow  # two in-process flights: the full suite runs it, the quick loop stays under a minute
+def test_the_same_flight_with_the_right_model_says_nothing_and_an_attack_stays_an_attack():
+    from mavguard.evaluate.lockstep import fly
+    from sitl_mock.attacks import Step
+
+    res = fly(_step_flight()).result
+    assert res["model_mismatch_t"] is None and res["false_attack_flags"] == 0
+    # a 3 m shift of the setpoints between the guard and the vehicle from the hover on: the echo
+    # shows it, so the model's flag is an attack, never a mismatch
+    att = fly(_step_flight(), attack=Step(magnitude=(3.0, 0.0, 0.0), onset=res["t_fly"] + 6.5)).result
+    assert att["attacker"] > 0 and att["echo"]["mismatched"] > 0
+    assert att["model_mismatch_t"] is None and att["model_mismatch"]["episodes"]["mismatch"] == 0
+    assert att["false_attack_flags"] >= 1 and att["rewritten_setpoints"] > 0
