@@ -233,7 +233,10 @@ def build(args, log=None, *, links=None, clock="wall", extra_stages=None):
         gcs.close()
         vehicle.close()
         raise UserError(f"cannot write the recording: {exc.strerror or exc}") from None
-    estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg), background=True)
+    # a vehicle's engine is built on a thread of its own live; on the events' clock (the
+    # lockstep evaluation) at once, as in a replay: the same flight must give the same result
+    estimators = Estimators(make_engine, args.mode, model_engine, base_model=model_values_of(cfg),
+                            background=clock == "wall")
     if record is not None:
         record.estimators = estimators
     live = None
