@@ -108,8 +108,13 @@ def _events(scenario: Scenario) -> list[float]:
 
 def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant: Optional[str] = None,
             rate: Optional[float] = None, noise: bool = False, plant_rate: float = 500.0,
-            setpoint_rate: Optional[float] = None, trace: Optional[list] = None) -> ArmResult:
-    """One closed-loop flight of ``scenario`` with the guard compensating as ``arm`` says."""
+            setpoint_rate: Optional[float] = None, trace: Optional[list] = None,
+            delivery: float = 0.0, told: Optional[float] = None) -> ArmResult:
+    """One closed-loop flight of ``scenario`` with the guard compensating as ``arm`` says.
+
+    ``delivery``: each setpoint the guard forwards reaches the plant that much later (a
+    link's latency, in vehicle seconds, rounded to the plant's steps); ``told``: how much
+    later the engine is told it is in force (default: ``delivery``, the arrival)."""
     t0w = time.perf_counter()
     rate = rate or guard.telemetry.rate
     kind = plant or scenario.plant
@@ -134,6 +139,9 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
     flags, last, first_attack, u_max, diverged, false_flags = [], None, None, 0.0, None, 0
     eng_time, eng_n = 0.0, 0
     sp_gcs = scenario.trajectory.setpoint(0.0)
+    told = delivery if told is None else told
+    late = int(round(delivery * plant_rate))  # plant steps from the guard to the plant
+    in_flight: list = []  # (plant step it arrives at, setpoint), in the order sent
     for k in range(n + 1):
         t = k * dtp
         if k % sp_every == 0:
@@ -169,9 +177,14 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
         if k % sp_every == 0 or k % every == 0:
             # each setpoint the GCS sends passes the guard, then the attacker
             fwd_ref = engine.forward(to_reference(sp_gcs), t)
-            engine.forwarded(fwd_ref, t)
+            engine.forwarded(fwd_ref, t + told)
             fwd = to_setpoint(fwd_ref)
-            plnt.set_setpoint(scenario.attack.tamper(fwd, t))
+            if late == 0:
+                plnt.set_setpoint(scenario.attack.tamper(fwd, t))
+            else:
+                in_flight.append((k + late, fwd))
+        while in_flight and in_flight[0][0] <= k:
+            plnt.set_setpoint(scenario.attack.tamper(in_flight.pop(0)[1], t))
         plnt.set_disturbance(scenario.disturbances.at(t))
         plnt.step(dtp)
         s = plnt.state

@@ -20,7 +20,8 @@ from typing import Optional
 
 import numpy as np
 
-from .calllog import COAST_REF, RESTART, CallLog, in_force_or, take
+from .calllog import COAST_REF, RESTART, CallLog, in_force_or
+from .delivery import over
 from .model import Reference, control, position_error
 from .outputs import RunResult
 from .system import OUT
@@ -155,12 +156,13 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         for q in range(e, e1):
             te = evt[q]
             pending.append((t_last if te != te else te, evr[q]))
-        mid = t_last + 0.5 * (tk - t_last)  # the arithmetic of step(), to the last bit
-        if pending:
-            fwd, pending = take(pending, mid, fwd, cfg.max_gap)
+        if pending:  # the arithmetic of step() (Engine._in_force_over), to the last bit
+            segs, fwd, pending = over(pending, t_last, tk, fwd, cfg.latency, cfg.max_gap)
+        else:
+            segs = ((1.0, fwd),)
         gcs = R_all[k]
-        starts.append(in_force_or(fwd, gcs_prev))
-        ends.append(in_force_or(fwd, gcs))
+        starts.append(tuple((w, in_force_or(f, gcs_prev)) for w, f in segs))
+        ends.append(tuple((w, in_force_or(f, gcs)) for w, f in segs))
         snaps.append((fwd, tuple(pending), e1))
         gcs_prev = gcs
         e, t_last = e1, tk
@@ -190,8 +192,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     if cfg.envelope is not None:
         S0 = cfg.envelope.excess(U0)
         U0 = U0 - S0  # as the vehicle can follow it, as step() feeds the lag and the ISMSC
-    UF = control(Xm, tab.at(np.array(ends)))  # the setpoint in force, at the end of each step
-    UA = control(Xprev, tab.at(np.array(starts)))  # and at its start
+    UF, UFs = _over_steps(Xm, ends, tab)  # the setpoints in force, at the end of each step
+    UA, UAs = _over_steps(Xprev, starts, tab)  # and at its start
     W = np.empty((m, 13))
     W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
     Wp = np.empty((m, 13))
@@ -216,7 +218,8 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         # (under evidence, the whole F_hat: Engine._expected)
         for F, F0 in (((Fh, engine.F_hat),) if frozen else ((Fev, engine.F_ev), (Fh, engine.F_hat))):
             Fprev = np.vstack([F0[None, :], F[:-1]])
-            bad |= env.excess(UF + Fprev).any(axis=1) | env.excess(UA + Fprev).any(axis=1)
+            for C, used in UFs + UAs:  # each setpoint in force (step() clips each, then weighs)
+                bad |= env.excess(C + Fprev).any(axis=1) & used
         if bad.any():
             stop = int(np.argmax(bad))
     if stop == 0:
@@ -274,6 +277,36 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     if nz is not None and nz.commit(nz_plan, m):
         engine.set_noise(*nz.held)  # the last sample's update changed the noise in force
     return k0 + m, e_next, stop < len(ends)
+
+
+def _over_steps(X, segs: list, tab) -> tuple:
+    """The commands over each step of a run at the states ``X`` (a row a step), for the
+    setpoints in force over it (``segs``: per step ((weight, table index), ...), in time
+    order, delivery.over): their weighted mean, as Engine._expected_over adds them, and
+    each setpoint's command with the rows it is in force on ([(C, used)]).  A step with
+    one setpoint takes its command unweighted, as step() does."""
+    n = max(len(s) for s in segs)
+    if n == 1:
+        C = control(X, tab.at(np.array([s[0][1] for s in segs])))
+        return C, [(C, np.ones(len(segs), bool))]
+    m = len(segs)
+    idx = np.empty((m, n), dtype=np.intp)
+    wts = np.zeros((m, n))
+    used = np.zeros((m, n), bool)
+    for k, s in enumerate(segs):
+        for j, (w, i) in enumerate(s):
+            idx[k, j], wts[k, j], used[k, j] = i, w, True
+        idx[k, len(s):] = s[0][1]
+    single = (used.sum(axis=1) == 1)[:, None]
+    U, out = None, []
+    for j in range(n):
+        C = control(X, tab.at(idx[:, j]))
+        out.append((C, used[:, j]))
+        if j == 0:
+            U = np.where(single, C, wts[:, :1] * C)
+        else:
+            U = np.where(used[:, j:j + 1], U + wts[:, j:j + 1] * C, U)
+    return U, out
 
 
 _SHARED = ("cfg", "_gains", "thresholds")  # the configuration and its caches: not state

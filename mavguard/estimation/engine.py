@@ -53,6 +53,7 @@ import numpy as np
 
 from .batch import run_log
 from .calllog import FORWARDED, CallLog, in_force_or, take  # noqa: F401 - FORWARDED: the run() item tag, re-exported
+from .delivery import over
 from .compensation import Compensator
 from .detector import Detector, DetectorConfig
 from .equations import engage_force, interval_residual, kf_predicted, lag_output
@@ -86,7 +87,7 @@ class EngineConfig:
     rho: float = 2.0  # ISMSC modulation gain [m/s^2]
     phi: float = 0.2  # ISMSC boundary layer [m/s]
     u_max: float = 40.0  # limit on |u_c| [m/s^2]
-    latency: float = 0.0  # guard -> vehicle setpoint latency to predict across [s]
+    latency: float = 0.0  # a setpoint is in force at the vehicle this long after its report's time [s]
     predict: str = "full"  # extrapolate the lag-aware estimate across the hold: full | harmonic | none
     # While compensating, also cancel the AUD's component outside span(B), which the
     # UIO measures (its error settles at -(RA - L)^-1 R D dd): a velocity-setpoint shift
@@ -293,21 +294,46 @@ class Engine:
         delivered (fail-open, a signed frame) is not assumed delivered, and a replay
         that makes the same calls from the recording reaches the same state.
 
-        Report them in the order they were sent.  Over the step from one sample to the
-        next the setpoint in force is the last one sent before the middle of the step (a
-        setpoint sent later counts from the next step on).  Until the first call the
-        GCS's own reference is taken to be in force.
+        Report them in the order they were sent.  A setpoint is in force at the vehicle
+        from ``t`` plus the configured latency until the next one arrives; over a step in
+        which it changed, the observers take the commands of the setpoints in force,
+        weighted by the part of the step each was (delivery.py, docs/theory.md 17).
+        Until the first call the GCS's own reference is taken to be in force.
         """
         te = float(t) if t is not None else (self.t if self.t is not None else -math.inf)
         self._events.append((te, fwd))
         if self.loop is not None:
             self._loop_events.append((te, fwd))
 
-    def _in_force(self, t_mid: float) -> Optional[Reference]:
-        """Take the setpoints sent up to ``t_mid`` off the queue: the latest is in force."""
+    def _in_force(self, t: float) -> Optional[Reference]:
+        """Take the setpoints in force at the vehicle by ``t`` off the queue (sent up to
+        ``t`` less the latency): the latest is in force."""
         if self._events:
-            self.fwd, self._events = take(self._events, t_mid, self.fwd, self.cfg.max_gap)
+            self.fwd, self._events = take(self._events, t - self.cfg.latency, self.fwd, self.cfg.max_gap)
         return self.fwd
+
+    def _in_force_over(self, t0: float, t1: float) -> tuple:
+        """The setpoints in force over the step (t0, t1], each with the part of the step
+        it was in force (``delivery.over``); the last stays in force (``self.fwd``)."""
+        if not self._events:
+            return ((1.0, self.fwd),)
+        segs, self.fwd, self._events = over(self._events, t0, t1, self.fwd, self.cfg.latency, self.cfg.max_gap)
+        return segs
+
+    def _expected_over(self, x, segs, gcs, c=None) -> np.ndarray:
+        """``_expected`` over a step whose setpoint changed within it: the mean of the
+        commands of the setpoints in force, weighted by their parts of the step
+        (delivery.py); ``gcs`` the terms of the GCS's own setpoint, for a part before the
+        first report.  The last segment is evaluated last (its envelope state stays)."""
+        of = self.terms.of
+        if len(segs) == 1:
+            f = segs[0][1]
+            return self._expected(x, gcs if f is None else of(f), c)
+        u = None
+        for w, f in segs:
+            uf = w * self._expected(x, gcs if f is None else of(f), c)
+            u = uf if u is None else u + uf
+        return u
 
     # -- one telemetry sample ----------------------------------------------------
     def restart(self) -> None:
@@ -342,7 +368,8 @@ class Engine:
             c = None if loop is None else self._loop_resume(t, x, ft)
         else:
             dt = t - self.t
-            fwd = self._in_force(self.t + 0.5 * dt)
+            segs = self._in_force_over(self.t, t)
+            fwd = self.fwd
             ft = None if fwd is None else self.terms.of(fwd)
             c0 = None if loop is None else loop.c
             c = None if loop is None else self._loop_resume(t, x, in_force_or(ft, rt))
@@ -360,10 +387,10 @@ class Engine:
         else:
             # the command over the step, at both ends, for the setpoint in force
             w0 = self._w
-            w0[6:9] = self._expected(self._x, in_force_or(ft, self._terms_prev), c0)
+            w0[6:9] = self._expected_over(self._x, segs, self._terms_prev, c0)
             self._excess, self._clamp_z = None, 0.0
             tf = in_force_or(ft, rt)
-            u_fwd = self._expected(x, tf, c)
+            u_fwd = self._expected_over(x, segs, rt, c)
             if loop is not None:
                 # PX4's anti-windup acts on the setpoint its loop has at the sample, which
                 # may have arrived after the step's middle (15.3a)
@@ -664,11 +691,15 @@ class Engine:
         return flag, det.compensated, comp.on, start
 
     def predicted(self, X, F_hat, dt):
-        """F_hat held until the next sample: aim at the middle of it, plus the latency
-        (the lag-aware filter's model carries it there; the RAO's estimate is held)."""
+        """F_hat held until the next sample: aim at the middle of it (the lag-aware
+        filter's model carries it there; the RAO's estimate is held).  Not across the
+        delivery latency as well: extrapolated that far along its ramp, the estimate's
+        transients make the correction overshoot (in process, a 24 ms delivery rang at
+        3.9 m/s^2 above 2 Hz after onset, against 0.7 aimed at the middle, and 40 ms
+        diverged; docs/theory.md 17)."""
         if self.kf is None or self.cfg.predict == "none":
             return F_hat
-        return kf_predicted(X, self.sys.pred_idx, 0.5 * dt + self.cfg.latency, self.cfg.predict == "full")
+        return kf_predicted(X, self.sys.pred_idx, 0.5 * dt, self.cfg.predict == "full")
 
     # -- many samples at once (replay) ----------------------------------------------
     def run(self, items) -> list:

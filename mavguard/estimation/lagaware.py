@@ -30,7 +30,7 @@ fed with interpolated samples cannot follow a lag that is faster than the
 telemetry (15 rad/s against 10 Hz).  F_hat is the attack at the command level, not lagged,
 so -F_hat cancels it where it enters: in the setpoint.  The engine extrapolates it
 along its ramp (and the harmonic along its known frequency) to the middle of the
-next hold interval plus the link latency.
+next hold interval.
 """
 
 from __future__ import annotations

@@ -69,8 +69,10 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
                    help="telemetry rate to ask for (default: the config's [telemetry] rate, 50)")
     p.add_argument("--latency", type=float, default=None, metavar="S",
-                   help="guard -> vehicle latency the estimator predicts across, in vehicle seconds "
-                        "(default: the config's [compensation] latency)")
+                   help="vehicle seconds from the guard sending a setpoint to its taking effect, beyond "
+                        "the guard's estimate of the vehicle clock (the telemetry's way down and the "
+                        "setpoint's way up; docs/theory.md 17); default: the config's [compensation] "
+                        "latency, 0, right for a local link")
     p.add_argument("--record", metavar="OUT.mcap", help="record raw frames and decoded channels to MCAP")
     p.add_argument("--tlog", metavar="OUT.tlog", help="record both directions to a tlog (MAVProxy, QGC)")
     p.add_argument("--foxglove", metavar="[HOST:]PORT",
