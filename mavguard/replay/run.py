@@ -128,10 +128,19 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
         run_mode = ("compensate" if info.rewritten or info.guard_setpoints else
                     live if live in ("monitor", "compensate") else "monitor")
     vehicles = {}
-    for sysid, vc in calls.items():
-        track, us = _run_engine_log(vc.log, engine_config(run_mode), sysid)
-        vehicles[sysid] = VehicleReplay(sysid, vc.autopilot, track, vc.counters, vc.pauses, vc.ref_problems,
-                                        run_mode, us)
+    # the engine's runs, like the guard pass, make few cycles and many short-lived containers
+    # while the pass's records (the references, the call log) are alive: the cyclic collector
+    # would walk those again and again, a sixth of replay() on the bench flight, for nothing
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        for sysid, vc in calls.items():
+            track, us = _run_engine_log(vc.log, engine_config(run_mode), sysid)
+            vehicles[sysid] = VehicleReplay(sysid, vc.autopilot, track, vc.counters, vc.pauses, vc.ref_problems,
+                                            run_mode, us)
+    finally:
+        if collecting:
+            gc.enable()
     return Replay(info, vehicles, evs, time.perf_counter() - t0, run_mode)
 
 
