@@ -16,11 +16,12 @@ samples make a run, the setpoints in force over each step (the queue rule of
 from __future__ import annotations
 
 import copy
+from itertools import chain
 from typing import Optional
 
 import numpy as np
 
-from .calllog import COAST_REF, RESTART, CallLog, in_force_or
+from .calllog import COAST_REF, RESTART, CallLog
 from .delivery import over
 from .model import Reference, control, position_error
 from .outputs import RunResult
@@ -141,7 +142,7 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     pending = [(te, tab.index(f)) for te, f in engine._events]
     fwd = tab.index(engine.fwd)
     gcs_prev = tab.index(engine._ref_prev)
-    starts, ends, snaps = [], [], []
+    segs_l, g_start, g_end, snaps = [], [], [], []
     e, k, t_last = e0, k0, t_prev
     while k < n_all and k - k0 < engine.FAST_MAX:
         e1 = e
@@ -161,13 +162,14 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         else:
             segs = ((1.0, fwd),)
         gcs = R_all[k]
-        starts.append(tuple((w, in_force_or(f, gcs_prev)) for w, f in segs))
-        ends.append(tuple((w, in_force_or(f, gcs)) for w, f in segs))
+        segs_l.append(segs)
+        g_start.append(gcs_prev)
+        g_end.append(gcs)
         snaps.append((fwd, tuple(pending), e1))
         gcs_prev = gcs
         e, t_last = e1, tk
         k += 1
-    m = len(ends)
+    m = len(segs_l)
     if m < engine.FAST_MIN:
         return k0, e0, True
     Xm = X6[k0:k0 + m]
@@ -183,7 +185,7 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         if r < m:
             m = r
             Xm = Xm[:m]
-            del starts[m:], ends[m:]
+            del segs_l[m:], g_start[m:], g_end[m:]
     R = log.ref[k0:k0 + m]
     Xprev = np.vstack([engine._x[None, :], Xm[:-1]])  # the state at the start of each step
     rt = tab.at(R)
@@ -192,8 +194,7 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     if cfg.envelope is not None:
         S0 = cfg.envelope.excess(U0)
         U0 = U0 - S0  # as the vehicle can follow it, as step() feeds the lag and the ISMSC
-    UF, UFs = _over_steps(Xm, ends, tab)  # the setpoints in force, at the end of each step
-    UA, UAs = _over_steps(Xprev, starts, tab)  # and at its start
+    UF, UA, Us = _over_steps(Xm, Xprev, segs_l, g_start, g_end, tab)  # at each step's end and start
     W = np.empty((m, 13))
     W[:, :6], W[:, 6:9], W[:, 9:12], W[:, 12] = Xm, UF, U0, 1.0
     Wp = np.empty((m, 13))
@@ -218,8 +219,9 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
         # (under evidence, the whole F_hat: Engine._expected)
         for F, F0 in (((Fh, engine.F_hat),) if frozen else ((Fev, engine.F_ev), (Fh, engine.F_hat))):
             Fprev = np.vstack([F0[None, :], F[:-1]])
-            for C, used in UFs + UAs:  # each setpoint in force (step() clips each, then weighs)
-                bad |= env.excess(C + Fprev).any(axis=1) & used
+            for C, used in Us:  # each setpoint in force (step() clips each, then weighs)
+                bad |= env.excess(C + Fprev).any(axis=1) if used is None else (
+                    env.excess(C + Fprev).any(axis=1) & used)
         if bad.any():
             stop = int(np.argmax(bad))
     if stop == 0:
@@ -276,37 +278,57 @@ def _run(engine, log: CallLog, tab: RefTable, X6, lists, k0: int, e0: int, res) 
     engine.last = res.output(k0 + q)
     if nz is not None and nz.commit(nz_plan, m):
         engine.set_noise(*nz.held)  # the last sample's update changed the noise in force
-    return k0 + m, e_next, stop < len(ends)
+    return k0 + m, e_next, stop < len(segs_l)
 
 
-def _over_steps(X, segs: list, tab) -> tuple:
-    """The commands over each step of a run at the states ``X`` (a row a step), for the
-    setpoints in force over it (``segs``: per step ((weight, table index), ...), in time
-    order, delivery.over): their weighted mean, as Engine._expected_over adds them, and
-    each setpoint's command with the rows it is in force on ([(C, used)]).  A step with
-    one setpoint takes its command unweighted, as step() does."""
-    n = max(len(s) for s in segs)
+def _over_steps(X, Xprev, segs: list, g_start: list, g_end: list, tab) -> tuple:
+    """The commands over each step of a run, at its end (the states ``X``, a row a step)
+    and its start (``Xprev``), for the setpoints in force over it (``segs``: per step
+    ((weight, table index or None), ...), in time order, delivery.over; None: the GCS's
+    own, ``g_start`` / ``g_end`` at the two ends): their weighted means, as
+    Engine._expected_over adds them, and each setpoint's command with the rows it is in
+    force on ([(C, rows or None: all)]).  A step with one setpoint takes its command
+    unweighted, as step() does."""
+    n = max(map(len, segs))
     if n == 1:
-        C = control(X, tab.at(np.array([s[0][1] for s in segs])))
-        return C, [(C, np.ones(len(segs), bool))]
+        ie = [g if s[0][1] is None else s[0][1] for s, g in zip(segs, g_end)]
+        ia = [g if s[0][1] is None else s[0][1] for s, g in zip(segs, g_start)]
+        CF = control(X, tab.at(np.array(ie, dtype=np.intp)))
+        CA = control(Xprev, tab.at(np.array(ia, dtype=np.intp)))
+        return CF, CA, [(CF, None), (CA, None)]
+    # flattened (weight, index) of every step's setpoints, then scattered into n columns;
+    # a column a step does not use repeats its first setpoint with weight 0
     m = len(segs)
-    idx = np.empty((m, n), dtype=np.intp)
-    wts = np.zeros((m, n))
-    used = np.zeros((m, n), bool)
-    for k, s in enumerate(segs):
-        for j, (w, i) in enumerate(s):
-            idx[k, j], wts[k, j], used[k, j] = i, w, True
-        idx[k, len(s):] = s[0][1]
+    cnt = np.fromiter(map(len, segs), dtype=np.intp, count=m)
+    flat = list(chain.from_iterable(segs))
+    Wf = np.fromiter((w for w, _ in flat), dtype=float, count=len(flat))
+    Ff = np.fromiter((-1 if f is None else f for _, f in flat), dtype=np.intp, count=len(flat))
+    row = np.repeat(np.arange(m), cnt)
+    col = np.arange(len(flat)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    mine = Ff < 0  # before the first report: the GCS's own, at each end
+    Fe = np.where(mine, np.repeat(np.asarray(g_end, dtype=np.intp), cnt), Ff)
+    Fa = np.where(mine, np.repeat(np.asarray(g_start, dtype=np.intp), cnt), Ff)
+    first = col == 0
+    IE = np.repeat(Fe[first][:, None], n, axis=1)
+    IA = np.repeat(Fa[first][:, None], n, axis=1)
+    IE[row, col], IA[row, col] = Fe, Fa
+    W = np.zeros((m, n))
+    W[row, col] = Wf
+    used = W > 0.0
     single = (used.sum(axis=1) == 1)[:, None]
-    U, out = None, []
-    for j in range(n):
-        C = control(X, tab.at(idx[:, j]))
-        out.append((C, used[:, j]))
-        if j == 0:
-            U = np.where(single, C, wts[:, :1] * C)
-        else:
-            U = np.where(used[:, j:j + 1], U + wts[:, j:j + 1] * C, U)
-    return U, out
+    out = []
+    means = []
+    for Xs, I in ((X, IE), (Xprev, IA)):
+        U = None
+        for j in range(n):
+            C = control(Xs, tab.at(I[:, j]))
+            out.append((C, used[:, j]))
+            if j == 0:
+                U = np.where(single, C, W[:, :1] * C)
+            else:
+                U = np.where(used[:, j:j + 1], U + W[:, j:j + 1] * C, U)
+        means.append(U)
+    return means[0], means[1], out
 
 
 _SHARED = ("cfg", "_gains", "thresholds")  # the configuration and its caches: not state
