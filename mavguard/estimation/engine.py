@@ -484,57 +484,61 @@ class Engine:
         self._loop_ref = last if changes else ref0
         return (None if ref0 is None else of(ref0)), changes
 
-    def track(self, t: float, v) -> None:
+    def track(self, t: float, p, v) -> None:
         """A telemetry sample while the estimator waits and the vehicle flies a setpoint the
-        guard may not know (another mode, a failsafe): only the velocity's filtered
-        derivative (15.2) follows it, so that ``resync`` has the vehicle's D term."""
+        guard may not know (another mode, a failsafe): only the state and the velocity's
+        filtered derivative (15.2) follow it, for ``resync``."""
         if self.loop is None:
             return
-        v = np.asarray(v, dtype=float)
-        if not math.isfinite(v[0] + v[1] + v[2]):
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
+        if not math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5]):
             return
         trk = self._trk
         if trk is None or not 0.0 < t - trk[0] <= self.cfg.max_gap:
-            self._trk = (t, v, np.zeros(3))
+            self._trk = (t, x, np.zeros(3))
             return
         h = t - trk[0]
-        self._trk = (t, v, filtered_derivative_step(trk[2], self.loop.alpha(h), trk[1], v, h))
+        self._trk = (t, x, filtered_derivative_step(trk[2], self.loop.alpha(h), trk[1][3:], x[3:], h))
 
-    def resync(self, t_e: float, vel_sp, acc_sp, a_ff, t: float, v) -> Optional[np.ndarray]:
+    def resync(self, t_e: float, vel_sp, acc_sp, ref: Reference, t: float, p, v) -> Optional[np.ndarray]:
         """Start the velocity loop again from the vehicle's own report of its controller run
-        at ``t_e`` (POSITION_TARGET_LOCAL_NED: ``vel_sp``, ``acc_sp``, NaN where absent), with
-        ``a_ff`` the acceleration feed-forward of the setpoint in force then, at the sample
-        (``t``, ``v``) the estimator starts on: the integrator by (15.7), carried on to ``t``
-        by (15.3), the derivative filter where ``track`` left it.  The next ``step`` starts
-        the loop on it (``VelocityLoop.start`` keeps I).  Returns I (None: no loop)."""
+        at ``t_e`` (POSITION_TARGET_LOCAL_NED: ``vel_sp``, ``acc_sp``, NaN where absent) of the
+        setpoint ``ref``, before the sample (``t``, ``p``, ``v``) the estimator starts on: the
+        integrator by (15.7) at the report, on the state interpolated between the last sample
+        ``track`` saw and this one, with the derivative filter where ``track`` left it; the
+        next ``step`` then runs the loop on from the report to the sample as from a sample of
+        its own (15.3, each setpoint from its arrival, 15.3a).  Returns I (None: no loop)."""
         loop = self.loop
         if loop is None:
             return None
-        v = np.asarray(v, dtype=float)
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
         vel_sp, acc_sp = np.asarray(vel_sp, dtype=float), np.asarray(acc_sp, dtype=float)
         trk = self._trk
-        if trk is not None and 0.0 < t - trk[0] <= self.cfg.max_gap:
-            t0, v0, vd0 = trk
+        if trk is not None and 0.0 < t - trk[0] <= self.cfg.max_gap and t_e < t:
+            t0, x0, vd0 = trk
             h = t - t0
-            vd = filtered_derivative_step(vd0, loop.alpha(h), v0, v, h)
+            vd = filtered_derivative_step(vd0, loop.alpha(h), x0[3:], x[3:], h)
             s = min(max((t_e - t0) / h, 0.0), 1.0)
-            v_e, vd_e = v0 + s * (v - v0), vd0 + s * (vd - vd0)
+            x_e, vd_e, t_s = x0 + s * (x - x0), vd0 + s * (vd - vd0), max(t_e, t0)
         else:
-            vd = vd_e = np.zeros(3)
-            v_e = v
-        I_e = loop.integrator_from_report(vel_sp, acc_sp, a_ff, v_e, vd_e)
-        # (15.3) from the report's run to the sample, the trapezoid on the report's setpoint
-        I_t = I_e + loop.ki * (0.5 * (t - t_e)) * ((vel_sp - v_e) + (vel_sp - v))
+            x_e, vd_e, t_s = x, np.zeros(3), t
+        a_ff = ref.acceleration if ref.acceleration is not None else np.zeros(3)
+        I_e = loop.integrator_from_report(vel_sp, acc_sp, a_ff, x_e[3:], vd_e)
         I = loop.I.copy()
-        ok = np.isfinite(I_t)
-        I[ok] = I_t[ok]
+        ok = np.isfinite(I_e)
+        I[ok] = I_e[ok]
         if not (math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1])):
             I[0] = I[1] = 0.0  # no horizontal velocity loop: resetIntegralXY
         I[2] = min(max(I[2], -GRAVITY), GRAVITY)
+        # the loop's own sample at the report: the setpoint in force there by arrival (15.3a)
+        start, _ = self._loop_changes(t_s, t_s)
         loop.I = I
-        self._loop_t = None  # the loop starts at the next step, on this I
-        self._seed_vd = vd
-        return I
+        loop.start(x_e, self.terms.of(ref) if start is None else start)
+        loop.vd = vd_e
+        loop.c = (loop.I - loop.kd * loop.vd) * loop.on_last
+        self._loop_t = t_s if t_s < t else None
+        self._seed_vd = None if t_s < t else vd
+        return loop.I
 
     def coast(self, t: float, p, v) -> None:
         """A telemetry sample while the estimator is paused and the vehicle still flies

@@ -427,7 +427,7 @@ class DetectStage:
             est.paused_samples += 1
             track = getattr(est.engine, "track", None)  # (a replay's collecting pass has none)
             if track is not None:
-                track(smp.t, smp.v)
+                track(smp.t, smp.p, smp.v)
             if reason is not AWAIT:
                 # the vehicle may fly what the guard does not see: start again from its report
                 est.resync, est.wait_since = True, None
@@ -512,8 +512,7 @@ class DetectStage:
         if rep[0] >= est.wait_since - STAMP:
             ref = report_shows(rep, est.sent, self.guard.opts.ref_timeout)
             if ref is not None:
-                a_ff = ref.acceleration if ref.acceleration is not None else np.zeros(3)
-                est.engine.resync(rep[0], rep[2], rep[3], a_ff, t, smp.v)
+                est.engine.resync(rep[0], rep[2], rep[3], ref, t, smp.p, smp.v)
                 est.resync = False
                 return None
         if t - est.wait_since > REPORT_STREAM:
