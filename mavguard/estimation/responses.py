@@ -45,6 +45,21 @@ def _code() -> str:
     return _CODE[0]
 
 
+def _stable(x):
+    """``x`` (the gains: dicts of arrays and of the design's notes) as a value whose repr is
+    the same in every process: the in-process keys take np.asarray(v).tobytes() of every
+    gain, which for a dict is the address of the object."""
+    if isinstance(x, dict):
+        return tuple(sorted((str(k), _stable(v)) for k, v in x.items()))
+    if isinstance(x, (list, tuple)):
+        return tuple(_stable(v) for v in x)
+    if isinstance(x, np.ndarray) and x.dtype != object:
+        return x.dtype.str, x.shape, x.tobytes()
+    if x is None or isinstance(x, (bool, int, float, str, bytes)):
+        return x
+    return repr(x)
+
+
 def _name(engine) -> str:
     return f"{engine.__module__}.{engine.__qualname__}"
 
@@ -162,7 +177,8 @@ def noise_response(engine, config, seconds: float = 4.0) -> tuple:
                                              for k, v in g.items())))
     hit = _NOISE.get(key)
     if hit is None:
-        hit = _NOISE[key] = stored("noise", key + (seconds, _name(engine)), lambda: _noise_response(engine, config, seconds))
+        disk = key[:-1] + (_stable(config.gains), seconds, _name(engine))
+        hit = _NOISE[key] = stored("noise", disk, lambda: _noise_response(engine, config, seconds))
     return hit
 
 
@@ -205,7 +221,8 @@ def spurious_taps(engine, config, tail: float = 1e-3) -> np.ndarray:
            tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values() for k, v in g.items())))
     hit = _SPURIOUS.get(key)
     if hit is None:
-        hit = _SPURIOUS[key] = stored("taps", key + (tail, _name(engine)), lambda: (_taps(engine, config, tail),))[0]
+        disk = key[:-1] + (_stable(config.gains), tail, _name(engine))
+        hit = _SPURIOUS[key] = stored("taps", disk, lambda: (_taps(engine, config, tail),))[0]
     return hit
 
 
