@@ -44,3 +44,13 @@ def test_off_keeps_nothing(tmp_path, monkeypatch):
     responses.stored("t", (1,), _compute(calls))
     responses.stored("t", (1,), _compute(calls))
     assert len(calls) == 2
+
+
+def test_the_key_takes_the_gains_by_value():
+    import copy
+
+    g = {"meta": {"design": {"solver": "scs"}, "wall_s": 1.5}, "uio": {"R": np.eye(3), "L": np.ones((3, 2))}}
+    same = copy.deepcopy(g)  # other objects, the same values: the key of another process
+    assert repr(responses._stable(g)) == repr(responses._stable(same))
+    same["uio"]["L"][0, 0] = 2.0
+    assert repr(responses._stable(g)) != repr(responses._stable(same))
