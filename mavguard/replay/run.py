@@ -121,19 +121,19 @@ def replay(path: str, engine_config: Callable[[str], object], mode: Optional[str
     never rewritten), else what the recording's metadata says, else monitor.
     """
     t0 = time.perf_counter()
-    info, calls, evs = guard_pass(path, use_attitude, progress)
-    run_mode = mode
-    if run_mode is None:
-        live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
-        run_mode = ("compensate" if info.rewritten or info.guard_setpoints else
-                    live if live in ("monitor", "compensate") else "monitor")
-    vehicles = {}
-    # the engine's runs, like the guard pass, make few cycles and many short-lived containers
-    # while the pass's records (the references, the call log) are alive: the cyclic collector
-    # would walk those again and again, a sixth of replay() on the bench flight, for nothing
+    # the cyclic collector is off throughout, as in the guard pass: the call log's columns
+    # and the engine's runs make few cycles and many short-lived containers while the pass's
+    # records (the references, the samples) are alive, which each collection walks again
     collecting = gc.isenabled()
     gc.disable()
     try:
+        info, calls, evs = guard_pass(path, use_attitude, progress)
+        run_mode = mode
+        if run_mode is None:
+            live = (info.metadata.get("mavguard") or {}).get("mode") if info.metadata else None
+            run_mode = ("compensate" if info.rewritten or info.guard_setpoints else
+                        live if live in ("monitor", "compensate") else "monitor")
+        vehicles = {}
         for sysid, vc in calls.items():
             track, us = _run_engine_log(vc.log, engine_config(run_mode), sysid)
             vehicles[sysid] = VehicleReplay(sysid, vc.autopilot, track, vc.counters, vc.pauses, vc.ref_problems,
