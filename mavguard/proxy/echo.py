@@ -658,29 +658,32 @@ class EchoStage:
             if rec is not None and getattr(rec, "mcap", None) is not None:
                 rec._call(rec.mcap.record, "/guard/echo", doc, t_ns, t)
 
-    def coverage(self, v: VehicleState, t0: float, t1: float, gap: float) -> str:
+    def coverage(self, v: VehicleState, t0: float, t1: float, gap: float, since: Optional[float] = None) -> str:
         """What the echoes say about the vehicle time from ``t0`` to ``t1`` and since
         (``mismatch.MismatchStage``): "tampered" (an echo stamped from ``t0 - gap`` on
         mismatched or was a timing verdict, or the evidence stands), "clean" (matched echoes
-        from at most ``gap`` after ``t0`` to at or after ``t1``, none further apart than
-        ``gap``), "pending" (clean so far, the newest within ``gap`` before ``t1``: the next
-        one decides) or "uncovered" (no judged echo stream over the span)."""
+        from at most ``gap`` after ``since`` (default ``t0``) to at or after ``t1``, none
+        further apart than ``gap``), "pending" (clean so far, the newest within ``gap``
+        before ``t1``: the next one decides) or "uncovered" (no judged echo stream over the
+        span)."""
         st = self._st.get(v.sysid)
         if st is None:
             return "uncovered"
         if st.evidence:
             return "tampered"
+        since = t0 if since is None else max(t0, since)
         ts = []
         for t, status in reversed(st.recent):
             if t < t0 - gap:
                 break
             if status != "match":
                 return "tampered"
-            ts.append(t)
+            if t >= since - gap:
+                ts.append(t)
         if not ts:
             return "uncovered"
         ts.reverse()
-        if ts[0] > t0 + gap:
+        if ts[0] > since + gap:
             return "uncovered"
         for a, b in zip(ts, ts[1:]):
             if b - a > gap:

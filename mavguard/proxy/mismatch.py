@@ -18,9 +18,13 @@ the detector's warm-up until the evidence is gone):
   echo, the echo was not judged there: a pause, an offset frame, the first second): the
   model's verdict, as without the echo -- until a mismatch was said: from then on the model
   is known wrong and its evidence alone is no attack;
-* **clean** -- matched echoes cover the window with no gap longer than ``gap`` and the
-  newest was stamped at or after the episode's first sample: the vehicle flies exactly what
-  the guard sent, so the model is wrong: "model mismatch";
+* **clean** -- none of that, and matched echoes cover the last ``covered`` vehicle s before
+  the episode (from the estimator's start if that is later) with no gap longer than ``gap``,
+  the newest stamped at or after the episode's first sample: the vehicle flies exactly what
+  the guard sent, so the model is wrong: "model mismatch".  (Over the whole window a gap is
+  common: the echo is not judged in a pause of the GCS's stream longer than 0.5 s, while the
+  estimator runs on for 1 s; an attack confined to such a gap and flagged more than
+  ``covered`` after it ended would be taken for a mismatch);
 * **pending** -- covered so far, but no echo yet stamped at or after the episode's start
   (the echo comes every 1 / rate s, a round trip late): the attack flag waits for it, at most
   ``wait`` vehicle s, after which the episode is uncovered; the compensation does not wait
@@ -85,12 +89,13 @@ class MismatchStage:
     compensation's refresh and the alert): ``echo`` is the ``echo.EchoStage`` (None: no
     echo, nothing changes)."""
 
-    def __init__(self, estimators, echo, warmup: float = 1.0, lookback: float = 5.0,
+    def __init__(self, estimators, echo, warmup: float = 1.0, lookback: float = 5.0, covered: float = 1.0,
                  gap: Optional[float] = None, wait: Optional[float] = None):
         self.estimators = estimators
         self.echo_stage = echo
         self.warmup = float(warmup)
-        self.lookback = float(lookback)
+        self.lookback = float(lookback)  # vehicle s before the evidence: any tampering seen there counts
+        self.covered = float(covered)  # vehicle s before the evidence the echo must cover without a gap
         period = 1.0 / echo.rate if echo is not None else 0.1
         # three echo periods: one echo lost or skipped is no gap; a pause of the stream is
         self.gap = float(gap) if gap is not None else 3.0 * period
@@ -174,7 +179,7 @@ class MismatchStage:
         t0 = t_ev - self.lookback
         if started is not None:
             t0 = max(t0, started)
-        how = self.echo_stage.coverage(v, t0, t_ev, self.gap)
+        how = self.echo_stage.coverage(v, t0, t_ev, self.gap, since=t_ev - self.covered)
         prev = st.episode
         if how == "pending" and t - t_ev > self.wait:
             how = "uncovered"  # the echo stopped coming

@@ -76,6 +76,11 @@ def test_coverage_reads_the_judged_echoes():
     r2.echoes(1.5, 3.0)  # a gap of 0.5 s (echoes skipped: a pause of the stream)
     assert r2.echo.coverage(r2.v, 0.5, 2.9, 0.3) == "uncovered"
     assert r2.echo.coverage(r2.v, 1.6, 2.9, 0.3) == "clean"
+    assert r2.echo.coverage(r2.v, 0.5, 2.9, 0.3, since=1.9) == "clean"  # the gap is before ``since``
+    r2.echo._state(r2.v).recent.appendleft((0.2, "mismatch"))
+    assert r2.echo.coverage(r2.v, 0.5, 2.9, 0.3, since=1.9) == "clean"  # before t0 - gap
+    r2.echo._state(r2.v).recent.insert(5, (0.55, "mismatch"))
+    assert r2.echo.coverage(r2.v, 0.5, 2.9, 0.3, since=1.9) == "tampered"  # in the window
     r2.echo._state(r2.v).evidence = True
     assert r2.echo.coverage(r2.v, 1.6, 2.9, 0.3) == "tampered"
 
@@ -184,6 +189,17 @@ def test_the_daemons_guard_puts_the_stage_before_the_refresh_and_the_alert(autop
         assert guard.stages[i].echo_stage is guard.stages[names.index("EchoStage")]
     finally:
         fwd.close()
+
+
+def test_a_gap_in_the_echo_more_than_a_second_before_the_evidence_does_not_uncover_it():
+    r = _Rig()
+    r.echoes(0.0, 2.0)
+    r.echoes(2.8, 5.0)  # a pause of the GCS's stream: no echo judged from 2.0 to 2.8
+    assert r.step(4.0, 1) == 0 and r.stage.standing(1)
+    r = _Rig()
+    r.echoes(0.0, 2.0)
+    r.echoes(3.5, 5.0)
+    assert r.step(4.0, 1) == 1  # the gap ends within a second of the evidence: uncovered
 
 
 def test_once_said_an_uncovered_episode_is_no_attack_but_a_tampered_one_is():
