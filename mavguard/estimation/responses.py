@@ -27,6 +27,7 @@ _SPURIOUS: dict = {}
 
 #: where the responses are kept across processes (``stored``); "" or "off": nowhere
 CACHE_ENV = "MAVGUARD_CACHE"
+KEEP = 256  # files kept (two per configuration)
 _CODE: list = []  # the fingerprint of the code the responses come from, once per process
 
 
@@ -98,6 +99,9 @@ def stored(kind: str, key: tuple, compute) -> tuple:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **{f"a{i}": np.asarray(a) for i, a in enumerate(out)})
         os.replace(tmp, path)  # whole or not at all, whoever else writes it
+        kept = sorted(d.glob("*.npz"), key=lambda f: f.stat().st_mtime)
+        for f in kept[:-KEEP]:  # the oldest beyond KEEP: a cache, not an archive
+            f.unlink(missing_ok=True)
     except OSError:
         pass
     return out

@@ -54,3 +54,11 @@ def test_the_key_takes_the_gains_by_value():
     assert repr(responses._stable(g)) == repr(responses._stable(same))
     same["uio"]["L"][0, 0] = 2.0
     assert repr(responses._stable(g)) != repr(responses._stable(same))
+
+
+def test_the_oldest_beyond_keep_are_removed(tmp_path, monkeypatch):
+    monkeypatch.setenv(responses.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(responses, "KEEP", 3)
+    for i in range(5):
+        responses.stored("t", (i,), _compute([]))
+    assert len(list(tmp_path.glob("*.npz"))) == 3
