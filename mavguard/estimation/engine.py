@@ -66,7 +66,7 @@ from .rao import RAO
 from .system import OUT, StackedSystem
 from .uio import UIO
 from .noise import NoiseEstimate
-from .velloop import GRAVITY, VelocityLoop, filtered_derivative_step
+from .velloop import VelocityLoop
 from .validity import ModelError, Widening, coupling, held, shrink, transient
 
 COMPENSATION = ("none", "estimate", "ismsc")
@@ -485,53 +485,22 @@ class Engine:
         return (None if ref0 is None else of(ref0)), changes
 
     def track(self, t: float, p, v) -> None:
-        """A telemetry sample while the estimator waits and the vehicle flies a setpoint the
-        guard may not know (another mode, a failsafe): only the state and the velocity's
-        filtered derivative (15.2) follow it, for ``resync``."""
-        if self.loop is None:
-            return
-        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
-        if not math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5]):
-            return
-        trk = self._trk
-        if trk is None or not 0.0 < t - trk[0] <= self.cfg.max_gap:
-            self._trk = (t, x, np.zeros(3))
-            return
-        h = t - trk[0]
-        self._trk = (t, x, filtered_derivative_step(trk[2], self.loop.alpha(h), trk[1][3:], x[3:], h))
+        """A sample while the estimator waits (the vehicle may fly what the guard does not
+        see): only the state and v'_f (15.2) follow it, for ``resync``."""
+        if self.loop is not None:
+            self._trk = self.loop.tracked(self._trk, t, p, v, self.cfg.max_gap)
 
     def resync(self, t_e: float, vel_sp, acc_sp, ref: Reference, t: float, p, v) -> Optional[np.ndarray]:
-        """Start the velocity loop again from the vehicle's own report of its controller run
-        at ``t_e`` (POSITION_TARGET_LOCAL_NED: ``vel_sp``, ``acc_sp``, NaN where absent) of the
-        setpoint ``ref``, before the sample (``t``, ``p``, ``v``) the estimator starts on: the
-        integrator by (15.7) at the report, on the state interpolated between the last sample
-        ``track`` saw and this one, with the derivative filter where ``track`` left it; the
-        next ``step`` then runs the loop on from the report to the sample as from a sample of
-        its own (15.3, each setpoint from its arrival, 15.3a).  Returns I (None: no loop)."""
+        """The velocity loop from the vehicle's report (POSITION_TARGET_LOCAL_NED, NaN where
+        absent) of its run at ``t_e`` on ``ref``, before the sample (``t``, ``p``, ``v``):
+        I by (15.7) (``VelocityLoop.from_report``), the report the loop's own sample, run on
+        by the next ``step`` (15.3a).  Returns I (None: no loop)."""
         loop = self.loop
         if loop is None:
             return None
-        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
-        vel_sp, acc_sp = np.asarray(vel_sp, dtype=float), np.asarray(acc_sp, dtype=float)
-        trk = self._trk
-        if trk is not None and 0.0 < t - trk[0] <= self.cfg.max_gap and t_e < t:
-            t0, x0, vd0 = trk
-            h = t - t0
-            vd = filtered_derivative_step(vd0, loop.alpha(h), x0[3:], x[3:], h)
-            s = min(max((t_e - t0) / h, 0.0), 1.0)
-            x_e, vd_e, t_s = x0 + s * (x - x0), vd0 + s * (vd - vd0), max(t_e, t0)
-        else:
-            x_e, vd_e, t_s = x, np.zeros(3), t
-        a_ff = ref.acceleration if ref.acceleration is not None else np.zeros(3)
-        I_e = loop.integrator_from_report(vel_sp, acc_sp, a_ff, x_e[3:], vd_e)
-        I = loop.I.copy()
-        ok = np.isfinite(I_e)
-        I[ok] = I_e[ok]
-        if not (math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1])):
-            I[0] = I[1] = 0.0  # no horizontal velocity loop: resetIntegralXY
-        I[2] = min(max(I[2], -GRAVITY), GRAVITY)
-        # the loop's own sample at the report: the setpoint in force there by arrival (15.3a)
-        start, _ = self._loop_changes(t_s, t_s)
+        a_ff = np.zeros(3) if ref.acceleration is None else ref.acceleration
+        I, x_e, vd_e, t_s, vd = loop.from_report(self._trk, t_e, vel_sp, acc_sp, a_ff, t, p, v, self.cfg.max_gap)
+        start, _ = self._loop_changes(t_s, t_s)  # the setpoint in force at the report, by arrival
         loop.I = I
         loop.start(x_e, self.terms.of(ref) if start is None else start)
         loop.vd = vd_e

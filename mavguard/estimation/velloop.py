@@ -183,6 +183,44 @@ class VelocityLoop:
         vel_sp, acc_sp = np.asarray(vel_sp, float), np.asarray(acc_sp, float)
         return acc_sp - np.asarray(a_ff, float) - self.kv * (vel_sp - np.asarray(v, float)) + self.kd * np.asarray(vd, float)
 
+    def tracked(self, trk, t: float, p, v, max_gap: float):
+        """(t, x, v'_f) after a paused sample (``Engine.track``): the state and (15.2) on it,
+        from ``trk``, the last one (None, or older than ``max_gap``: v'_f starts at 0)."""
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
+        if not math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5]):
+            return trk
+        if trk is None or not 0.0 < t - trk[0] <= max_gap:
+            return (t, x, np.zeros(3))
+        h = t - trk[0]
+        return (t, x, filtered_derivative_step(trk[2], self.alpha(h), trk[1][3:], x[3:], h))
+
+    def from_report(self, trk, t_e: float, vel_sp, acc_sp, a_ff, t: float, p, v, max_gap: float) -> tuple:
+        """The loop's state at the vehicle's report of its run at ``t_e`` (``Engine.resync``):
+        (I by (15.7), the state there, v'_f there, the time taken for it, v'_f at ``t``).  The
+        state and v'_f are interpolated between ``trk`` (``tracked``) and the sample (``t``,
+        ``p``, ``v``), a report older than ``trk`` taken at ``trk``; I keeps its held value on
+        an axis the report has no velocity loop on, and its horizontal part is 0 where the
+        report has no horizontal velocity (``resetIntegralXY``); |I_z| <= g."""
+        x = np.array([p[0], p[1], p[2], v[0], v[1], v[2]], dtype=float)
+        vel_sp, acc_sp = np.asarray(vel_sp, dtype=float), np.asarray(acc_sp, dtype=float)
+        if trk is not None and 0.0 < t - trk[0] <= max_gap and t_e < t:
+            t0, x0, vd0 = trk
+            h = t - t0
+            vd = filtered_derivative_step(vd0, self.alpha(h), x0[3:], x[3:], h)
+            s = min(max((t_e - t0) / h, 0.0), 1.0)
+            x_e, vd_e, t_s = x0 + s * (x - x0), vd0 + s * (vd - vd0), max(t_e, t0)
+        else:
+            x_e, vd_e, t_s = x, np.zeros(3), t
+            vd = vd_e
+        I_e = self.integrator_from_report(vel_sp, acc_sp, a_ff, x_e[3:], vd_e)
+        I = self.I.copy()
+        ok = np.isfinite(I_e)
+        I[ok] = I_e[ok]
+        if not (math.isfinite(vel_sp[0]) and math.isfinite(vel_sp[1])):
+            I[0] = I[1] = 0.0  # no horizontal velocity loop: resetIntegralXY
+        I[2] = min(max(I[2], -GRAVITY), GRAVITY)
+        return I, x_e, vd_e, t_s, vd
+
     def step(self, h: float, x: np.ndarray, terms: tuple, changes=()) -> np.ndarray:
         """Advance (15.2), (15.3) over a step of ``h`` to sample ``x`` with the setpoint in
         force ``terms``; returns c of (15.1) at the sample.
