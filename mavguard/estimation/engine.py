@@ -313,8 +313,7 @@ class Engine:
         return self.fwd
 
     def _in_force_over(self, t0: float, t1: float) -> tuple:
-        """The setpoints in force over the step (t0, t1], each with the part of the step
-        it was in force (``delivery.over``); the last stays in force (``self.fwd``)."""
+        """The setpoints in force over the step (t0, t1] with their parts of it (delivery.over)."""
         if not self._events:
             return ((1.0, self.fwd),)
         segs, self.fwd, self._events = over(self._events, t0, t1, self.fwd, self.cfg.latency, self.cfg.max_gap)
@@ -666,10 +665,7 @@ class Engine:
     def predicted(self, X, F_hat, dt):
         """F_hat held until the next sample: aim at the middle of it (the lag-aware
         filter's model carries it there; the RAO's estimate is held).  Not across the
-        delivery latency as well: extrapolated that far along its ramp, the estimate's
-        transients make the correction overshoot (in process, a 24 ms delivery rang at
-        3.9 m/s^2 above 2 Hz after onset, against 0.7 aimed at the middle, and 40 ms
-        diverged; docs/theory.md 17)."""
+        delivery latency too: that overshoots (docs/theory.md 17)."""
         if self.kf is None or self.cfg.predict == "none":
             return F_hat
         return kf_predicted(X, self.sys.pred_idx, 0.5 * dt, self.cfg.predict == "full")
