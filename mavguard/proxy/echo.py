@@ -10,31 +10,15 @@ an echo that no setpoint the guard sent can explain, beyond the fields' resoluti
 direct evidence that something between the guard and the vehicle changed the setpoint:
 model-free, separate from the estimator's flags 0-3 (docs/echo.md).
 
-Per echo (``match``):
-
-* the candidates: the setpoints that can be in force at the vehicle when the echo was
-  made.  Each sent setpoint carries the guard's estimate t_f of the vehicle time it was
-  sent at (``VehicleClock.now``: the newest LOCAL_POSITION_NED's time_boot, extrapolated,
-  which lags the vehicle's clock by the downlink latency).  It arrives at
-  t_a in [t_f, t_f + window] (``window`` bounds the round trip in vehicle time).  The echo
-  stamped t_e (time_boot_ms, truncated) reflects the controller's last run before it,
-  at t_c in [t_e - period, t_e + 1 ms].  So the candidates are the newest setpoint with
-  t_f <= t_e - period - window (certainly arrived: older ones are superseded) and every
-  later one with t_f <= t_e + 1 ms + slack; an echo whose window reaches before the
-  first setpoint the guard saw is not judged;
-* each candidate's expected echo, by the autopilot's rule (``expected_ranges``): PX4
-  echoes its position setpoint as given (float32), its velocity only when no position
-  is controlled, its acceleration only when neither is (the others are its
-  controllers' outputs); ArduPilot echoes the guided target, cm float32 round trip, in
-  the sub-mode the setpoint's type_mask gives, and moves a pos+vel(+acc) target on by
-  its own velocity and acceleration each loop (``p0 + v0 tau + a0 tau^2 / 2``, tau the
-  time since arrival, in the range the window allows);
-* the echo matches when some candidate explains every compared field within the
-  field's resolution (``tolerance``, derived in docs/echo.md); else, when a setpoint the
-  guard sent outside the window explains it, it is a timing anomaly (``timing``: sent,
-  but delivered late or the vehicle's clock behind the guard's estimate); otherwise it is
-  a mismatch, and its ``excess`` (metres, m/s or m/s^2 beyond the tolerance, of the
-  candidate that comes closest) is reported.
+Per echo (``match``; the rules and the tolerances derived in docs/echo.md): the candidates
+are the setpoints that can be in force when the echo was made (each stamped t_f, the
+guard's estimate of the vehicle time it was sent at; arrived within ``window`` of it; the
+echo reflects the controller's last run before its stamp); each candidate's expected echo
+follows the autopilot's rule (``expected_ranges``: PX4 echoes what it controls as given,
+ArduPilot its guided target, moved on by its own velocity and acceleration); the echo
+matches when some candidate explains every compared field within its resolution
+(``tolerance``), is a timing anomaly when only a setpoint sent outside the window does
+(``timing``), and is otherwise a mismatch with its ``excess`` beyond the tolerance.
 
 What is not judged (``skipped``, by reason): the vehicle not following setpoints (not
 armed in OFFBOARD / GUIDED, or a mode change in flight), setpoints stopped (``STOPPED``),
