@@ -290,12 +290,7 @@ def test_a_rebuild_is_deferred_while_compensating_and_applied_when_idle():
     assert len(made) == 1
 
     def fly(t0, t1):
-        t = t0
-        while t < t1 - 1e-9:
-            h.clock.t += 0.02
-            h.from_gcs(setpoint(t=t))
-            h.from_vehicle(lpn(t))
-            t += 0.02
+        _fly(h, t0, t1)
 
     fly(1.0, 2.5)
     assert est.get(1).compensating
