@@ -87,8 +87,10 @@ def stored(kind: str, key: tuple, compute) -> tuple:
     path = d / f"{kind}-{name}.npz"
     try:
         with np.load(path, allow_pickle=False) as z:
-            return tuple(z[f"a{i}"] for i in range(len(z.files)))
-    except (OSError, ValueError, KeyError):
+            got = tuple(z[f"a{i}"] for i in range(len(z.files)))
+        if got and all(a.dtype.kind == "f" and np.all(np.isfinite(a)) for a in got):
+            return got  # (a damaged file, or one not of float arrays, is computed again)
+    except (OSError, ValueError, KeyError, EOFError):
         pass
     out = compute()
     try:
@@ -175,14 +177,13 @@ def noise_response(engine, config, seconds: float = 4.0) -> tuple:
     is linear there (no envelope, no model-error allowance, no compensation).  Cached
     per configuration."""
     m = config.model
+    # by value (``_stable``): equal configurations loaded apart share it, in a process as on disk
     key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
            m.structure, m.kp.tobytes(), m.kv.tobytes(), m.ki.tobytes(), m.kd.tobytes(), m.kd_lp,
-           config.detector.tau, tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values()
-                                             for k, v in g.items())))
+           config.detector.tau, _stable(config.gains), seconds, _name(engine))
     hit = _NOISE.get(key)
     if hit is None:
-        disk = key[:-1] + (_stable(config.gains), seconds, _name(engine))
-        hit = _NOISE[key] = stored("noise", disk, lambda: _noise_response(engine, config, seconds))
+        hit = _NOISE[key] = stored("noise", key, lambda: _noise_response(engine, config, seconds))
     return hit
 
 
@@ -222,11 +223,10 @@ def spurious_taps(engine, config, tail: float = 1e-3) -> np.ndarray:
     of each response is below ``tail`` of its sum (13.3); cached per configuration."""
     m = config.model
     key = (config.rate, config.estimator, config.attack_omega, repr(config.lagaware), m.lag.wn, m.lag.zeta,
-           tuple(sorted((k, np.asarray(v).tobytes()) for g in config.gains.values() for k, v in g.items())))
+           _stable(config.gains), tail, _name(engine))
     hit = _SPURIOUS.get(key)
     if hit is None:
-        disk = key[:-1] + (_stable(config.gains), tail, _name(engine))
-        hit = _SPURIOUS[key] = stored("taps", disk, lambda: (_taps(engine, config, tail),))[0]
+        hit = _SPURIOUS[key] = stored("taps", key, lambda: (_taps(engine, config, tail),))[0]
     return hit
 
 

@@ -62,3 +62,31 @@ def test_the_oldest_beyond_keep_are_removed(tmp_path, monkeypatch):
     for i in range(5):
         responses.stored("t", (i,), _compute([]))
     assert len(list(tmp_path.glob("*.npz"))) == 3
+
+
+def test_a_file_of_nonfinite_or_nonfloat_arrays_is_computed_again(tmp_path, monkeypatch):
+    monkeypatch.setenv(responses.CACHE_ENV, str(tmp_path))
+    calls = []
+    responses.stored("t", (1,), _compute(calls))
+    (f,) = tmp_path.glob("t-*.npz")
+    for bad in ({"a0": np.array([np.nan, 1.0]), "a1": np.zeros((2, 3))}, {"a0": np.array(["x"])}):
+        np.savez(f, **bad)
+        a = responses.stored("t", (1,), _compute(calls))
+        assert np.all(np.isfinite(a[0])) and a[1].shape == (2, 3)
+    assert len(calls) == 3
+
+
+def test_equal_configurations_loaded_apart_share_the_in_process_response():
+    from mavguard.config import GuardConfig
+    from mavguard.estimation.engine import Engine, noise_response
+    from mavguard.estimation.gains import load_gains
+    from mavguard.paths import shipped
+
+    def config():
+        cfg = GuardConfig.load(str(shipped("guard.toml")))
+        return cfg.engine_config(load_gains(shipped("gains/default.json")), compensation="none")
+
+    a, b = config(), config()
+    assert a.gains is not b.gains
+    assert noise_response(a) is noise_response(b)  # one experiment, not one per load
+    assert Engine(a) is not None
