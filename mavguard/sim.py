@@ -139,8 +139,8 @@ def run_arm(scenario: Scenario, guard: GuardConfig, gains: dict, arm: str, plant
     flags, last, first_attack, u_max, diverged, false_flags = [], None, None, 0.0, None, 0
     eng_time, eng_n = 0.0, 0
     sp_gcs = scenario.trajectory.setpoint(0.0)
-    told = delivery if told is None else told
     late = int(round(delivery * plant_rate))  # plant steps from the guard to the plant
+    told = late / plant_rate if told is None else told  # the arrival, as the plant has it
     in_flight: list = []  # (plant step it arrives at, setpoint), in the order sent
     for k in range(n + 1):
         t = k * dtp

@@ -404,7 +404,7 @@ class DetectStage:
         est = ests.by_sysid.get(v.sysid)
         if est is None:
             return
-        if ests._pending or ests._building:
+        if ests.waiting():
             est = self._apply_model(v, est)
         opts = g.opts
         now = g.clock()
