@@ -161,10 +161,16 @@ def test_px4_takeoff_offboard_square_corner_and_land_disarm():
     assert "Takeoff detected" in texts and "Landing detected" in texts
 
 
-def test_px4_offboard_loss_falls_back_to_hold_after_com_of_loss_t():
+def _px4_in_offboard() -> "Ground":
+    """An airborne PX4 face in OFFBOARD on one position setpoint, at 5 m."""
     g = Ground(px4(airborne=True, initial_position=(0, 0, -5)))
     g.setpoint(POS_ONLY, pos=(1, 0, -5))
     assert g.command(176, 1, 6) == M.MAV_RESULT_ACCEPTED
+    return g
+
+
+def test_px4_offboard_loss_falls_back_to_hold_after_com_of_loss_t():
+    g = _px4_in_offboard()
     g.run(0.9)
     assert g.v.mode == "offboard"
     g.run(0.3)  # 1.2 s since the last setpoint > COM_OF_LOSS_T = 1
@@ -175,9 +181,7 @@ def test_px4_offboard_loss_falls_back_to_hold_after_com_of_loss_t():
 def test_px4_offboard_loss_clears_when_the_setpoints_come_back():
     # PX4's failsafe framework removes the mode fallback when its condition clears: the
     # vehicle flies OFFBOARD again without a mode command; a mode the user asks for ends it
-    g = Ground(px4(airborne=True, initial_position=(0, 0, -5)))
-    g.setpoint(POS_ONLY, pos=(1, 0, -5))
-    assert g.command(176, 1, 6) == M.MAV_RESULT_ACCEPTED
+    g = _px4_in_offboard()
     g.run(1.2)
     assert g.v.mode == "hold"
     g.setpoint(POS_ONLY, pos=(2, 0, -5))
